@@ -1,0 +1,1 @@
+"""oralscan.drivers.scanner — scanner driver and its pluggable depth sources."""

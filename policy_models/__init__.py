@@ -1,0 +1,1 @@
+"""oralscan.policy_models — actor-critic network, ONNX export, training, baselines, evaluation."""

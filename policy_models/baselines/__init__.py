@@ -1,0 +1,1 @@
+"""oralscan.policy_models.baselines — the paper's scripted planners behind the Policy interface."""

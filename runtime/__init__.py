@@ -1,0 +1,1 @@
+"""oralscan.runtime — the deployment runtime: kinematics, trajectory limiting, memory, policy, safety, service."""

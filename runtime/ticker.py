@@ -1,0 +1,128 @@
+"""Periodic ticks for the asyncio control loop, released by a timer thread.
+
+``asyncio.sleep`` on this class of machine wakes 1.2 ms late at the median and 3 ms at p99 (the
+selector rounds timeouts up to whole milliseconds). A dedicated thread that sleeps to an absolute
+deadline and then hands the tick to the loop with ``call_soon_threadsafe`` arrives within a few
+hundred microseconds. :class:`Ticker` does that, and :class:`TickStats` measures how late each
+tick ran (release → callback start) and how long the callback took.
+
+Ticks never queue up: if the loop is still busy with tick k when tick k+1 is due, tick k+1 is
+counted as an overrun and skipped, so a stall never turns into a burst of catch-up commands.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+__all__ = ["Ticker", "TickStats", "percentile_summary"]
+
+
+def percentile_summary(values_s: list[float] | np.ndarray) -> dict[str, float]:
+    """Median, p95, p99 and max of a list of durations, in milliseconds (NaN when empty)."""
+    v = np.asarray(values_s, dtype=float) * 1e3
+    if v.size == 0:
+        return {"n": 0, "p50_ms": float("nan"), "p95_ms": float("nan"), "p99_ms": float("nan"),
+                "max_ms": float("nan")}
+    return {"n": int(v.size), "p50_ms": float(np.median(v)), "p95_ms": float(np.percentile(v, 95)),
+            "p99_ms": float(np.percentile(v, 99)), "max_ms": float(v.max())}
+
+
+@dataclass
+class TickStats:
+    """Per-tick timing of one periodic loop.
+
+    lateness_s: callback start − scheduled deadline, s. duration_s: callback run time, s.
+    overruns: ticks skipped because the previous one was still running.
+    """
+
+    period_s: float
+    lateness_s: list[float] = field(default_factory=list)
+    duration_s: list[float] = field(default_factory=list)
+    overruns: int = 0
+    max_samples: int = 200_000
+
+    def add(self, lateness: float, duration: float) -> None:
+        if len(self.lateness_s) < self.max_samples:
+            self.lateness_s.append(lateness)
+            self.duration_s.append(duration)
+
+    def summary(self) -> dict[str, object]:
+        """Lateness and duration percentiles (ms), overruns and ticks later than 2 ms."""
+        late = np.asarray(self.lateness_s)
+        return {
+            "period_ms": self.period_s * 1e3,
+            "ticks": len(self.lateness_s),
+            "overruns": self.overruns,
+            "late_over_2ms": int(np.sum(late > 2e-3)) if late.size else 0,
+            "lateness": percentile_summary(self.lateness_s),
+            "duration": percentile_summary(self.duration_s),
+        }
+
+
+class Ticker:
+    """Calls ``callback(deadline_ns)`` on ``loop`` every ``period_s``, from a timer thread.
+
+    Args:
+        loop: the running asyncio loop the callback must run on.
+        period_s: tick period, s (0.01 for the 100 Hz control loop).
+        callback: a plain (non-async) function; it must return quickly.
+        name: thread name, for debugging.
+    """
+
+    def __init__(self, loop: asyncio.AbstractEventLoop, period_s: float,
+                 callback: Callable[[int], None], name: str = "ticker") -> None:
+        if not period_s > 0:
+            raise ValueError(f"period_s must be > 0, got {period_s!r}")
+        self._loop = loop
+        self._period_ns = int(round(period_s * 1e9))
+        self._callback = callback
+        self._stop = threading.Event()
+        self._busy = threading.Event()
+        self.stats = TickStats(period_s)
+        self._thread = threading.Thread(target=self._run, name=name, daemon=True)
+
+    def start(self) -> None:
+        self._thread.start()
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self._thread.is_alive() and threading.current_thread() is not self._thread:
+            self._thread.join(timeout=1.0)
+
+    def _run(self) -> None:
+        next_ns = time.monotonic_ns() + self._period_ns
+        while not self._stop.is_set():
+            delay = (next_ns - time.monotonic_ns()) / 1e9
+            if delay > 0:
+                time.sleep(delay)
+            if self._stop.is_set():
+                break
+            if self._busy.is_set():
+                self.stats.overruns += 1
+            else:
+                self._busy.set()
+                try:
+                    self._loop.call_soon_threadsafe(self._fire, next_ns)
+                except RuntimeError:  # loop closed while we slept
+                    break
+            next_ns += self._period_ns
+            now = time.monotonic_ns()
+            if now > next_ns + self._period_ns:  # fell far behind: resynchronise, never burst
+                missed = (now - next_ns) // self._period_ns
+                self.stats.overruns += int(missed)
+                next_ns += int(missed) * self._period_ns
+
+    def _fire(self, deadline_ns: int) -> None:
+        start = time.monotonic_ns()
+        try:
+            self._callback(deadline_ns)
+        finally:
+            end = time.monotonic_ns()
+            self.stats.add((start - deadline_ns) / 1e9, (end - start) / 1e9)
+            self._busy.clear()

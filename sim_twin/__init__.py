@@ -1,0 +1,1 @@
+"""oralscan.sim_twin — jaws, simulated scanner, coverage and metrics, the MuJoCo twin, rollouts."""
