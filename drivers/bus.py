@@ -1,0 +1,368 @@
+"""Zenoh plumbing for the OralScan bus: sessions, typed publishers, hand-over buffers, liveliness.
+
+eclipse-zenoh 1.x has no asyncio API: subscriber callbacks run on Zenoh's threads. The rule here
+is that a callback only hands data over — it never decodes, blocks, waits or calls Zenoh:
+
+- :func:`subscribe` wraps each sample as a :class:`Received` (raw CDR bytes, declared schema,
+  receive time) and passes it to a sink: a :class:`LatestSlot` (keep only the newest), a
+  :class:`RingBuffer` (bounded, drops the oldest and counts it) or any non-blocking callable
+  such as ``lambda r: loop.call_soon_threadsafe(handle, r)``. The consumer decodes
+  (:meth:`Received.decode`), so the bytes stay available to the recorder exactly as received.
+- :class:`Publisher` validates and encodes a message and publishes it with the encoding
+  ``application/cdr;<typename>`` that :func:`oralscan.drivers.protocol.decode` checks.
+- :func:`declare_alive` / :class:`LivelinessWatcher` track which nodes are up.
+
+Sessions come from :func:`open_session`: multicast scouting off and explicit endpoints (tests and
+the twin use ``tcp/127.0.0.1:<port>``). Always close a session (``with open_session(...)``), or
+the process may hang at exit.
+"""
+
+from __future__ import annotations
+
+import collections
+import json
+import re
+import threading
+import time
+from dataclasses import dataclass
+from typing import Any, Callable, Generic, Iterable, TypeVar
+
+import zenoh
+
+from . import protocol
+from .protocol import Keys, ProtocolError
+
+__all__ = [
+    "endpoint", "open_session", "wait_for_peers", "encoding_for", "Publisher", "Received",
+    "subscribe", "LatestSlot", "RingBuffer", "declare_alive", "LivelinessWatcher", "request",
+    "reply",
+]
+
+T = TypeVar("T")
+
+_ENDPOINT_RE = re.compile(r"^(tcp|udp|tls|quic|unixsock-stream)/\S+$")
+_MODES = ("peer", "client", "router")
+
+
+def endpoint(port: int, host: str = "127.0.0.1") -> str:
+    """A TCP endpoint string, e.g. ``tcp/127.0.0.1:7420``."""
+    if not isinstance(port, int) or not 1 <= port <= 65535:
+        raise ValueError(f"port {port!r} must be an integer in 1..65535")
+    return f"tcp/{host}:{port}"
+
+
+def open_session(listen: Iterable[str] = (), connect: Iterable[str] = (), mode: str = "peer",
+                 extra: dict[str, Any] | None = None) -> zenoh.Session:
+    """Open a Zenoh session with multicast scouting off and explicit endpoints.
+
+    Args:
+        listen: endpoints to listen on, e.g. ``(endpoint(7420),)``.
+        connect: endpoints to connect to.
+        mode: ``peer`` (default), ``client`` or ``router``.
+        extra: further config entries, dotted path → value (JSON-serializable), e.g.
+            ``{"transport/auth/usrpwd/user": "runtime"}``.
+    """
+    listen, connect = tuple(listen), tuple(connect)
+    if mode not in _MODES:
+        raise ValueError(f"mode {mode!r} must be one of {_MODES}")
+    for ep in listen + connect:
+        if not isinstance(ep, str) or not _ENDPOINT_RE.match(ep):
+            raise ValueError(f"endpoint {ep!r} is not '<proto>/<address>' (e.g. tcp/127.0.0.1:7420)")
+    config = zenoh.Config()
+    entries: dict[str, Any] = {
+        "mode": mode,
+        "scouting/multicast/enabled": False,
+        "listen/endpoints": list(listen),
+        "connect/endpoints": list(connect),
+    }
+    entries.update(extra or {})
+    for key, value in entries.items():
+        config.insert_json5(key, json.dumps(value))
+    return zenoh.open(config)
+
+
+def wait_for_peers(session: zenoh.Session, count: int = 1, timeout_s: float = 5.0) -> bool:
+    """Poll until ``session`` has at least ``count`` connected peers or routers; True if so."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        info = session.info
+        if len(info.peers_zid()) + len(info.routers_zid()) >= count:
+            return True
+        if time.monotonic() >= deadline:
+            return False
+        time.sleep(0.01)
+
+
+def encoding_for(typename: str) -> zenoh.Encoding:
+    """The Zenoh encoding of a bus message type: ``application/cdr;<typename>``."""
+    return zenoh.Encoding.APPLICATION_CDR.with_schema(typename)
+
+
+class Publisher:
+    """A typed publisher: validates, CDR-encodes and puts messages of one type on one key.
+
+    Congestion control is DROP by default (a slow network drops samples rather than blocking
+    the caller); ``block=True`` makes ``put`` wait instead (offline replay that must lose
+    nothing). ``express`` sends each sample at once instead of batching.
+    """
+
+    def __init__(self, session: zenoh.Session, key: str, typename: str, *, express: bool = True,
+                 priority: zenoh.Priority = zenoh.Priority.DATA, block: bool = False) -> None:
+        protocol.msg_class(typename)
+        self.key = key
+        self.typename = typename
+        self.sent = 0
+        self._pub = session.declare_publisher(
+            key, encoding=encoding_for(typename),
+            congestion_control=zenoh.CongestionControl.BLOCK if block else zenoh.CongestionControl.DROP,
+            priority=priority, express=express)
+
+    def put(self, msg: Any) -> bytes:
+        """Encode (validating) and publish ``msg``; returns the payload bytes sent."""
+        payload = protocol.encode(self.typename, msg)
+        self._pub.put(payload)
+        self.sent += 1
+        return payload
+
+    def put_payload(self, payload: bytes) -> None:
+        """Publish already-encoded bytes (e.g. replayed ones) after checking they decode."""
+        protocol.decode(self.typename, payload)
+        self._pub.put(payload)
+        self.sent += 1
+
+    @property
+    def matched(self) -> bool:
+        """Whether a subscriber matching this publisher's key is known."""
+        return self._pub.matching_status
+
+    def close(self) -> None:
+        """Undeclare the publisher (the session's close does this too)."""
+        self._pub.undeclare()
+
+
+@dataclass(frozen=True)
+class Received:
+    """One sample as it arrived: raw payload bytes plus what is needed to decode them.
+
+    Attributes:
+        key: the sample's key expression.
+        typename: the type the subscriber expects.
+        payload: the CDR bytes exactly as received.
+        schema: the schema the sender declared (parsed from the encoding, or the raw encoding
+            text when it is not ``application/cdr;<type>``, so :meth:`decode` refuses it).
+        recv_ns: ``time.time_ns()`` when the callback ran.
+    """
+
+    key: str
+    typename: str
+    payload: bytes
+    schema: str
+    recv_ns: int
+
+    def decode(self) -> Any:
+        """The validated message; raises ProtocolError if the payload is malformed."""
+        return protocol.decode(self.typename, self.payload, self.schema)
+
+
+def _schema_text(encoding: zenoh.Encoding) -> str:
+    try:
+        return protocol.schema_from_encoding(encoding)
+    except ProtocolError:
+        return str(encoding)
+
+
+def subscribe(session: zenoh.Session, key: str, typename: str,
+              sink: Callable[[Received], None]) -> zenoh.Subscriber:
+    """Subscribe to ``key``; each PUT sample goes to ``sink`` as a :class:`Received`.
+
+    ``sink`` runs on a Zenoh thread and must not block (``LatestSlot.put``, ``RingBuffer.put``,
+    ``loop.call_soon_threadsafe`` …). DELETE samples are ignored.
+    """
+    protocol.msg_class(typename)
+
+    def on_sample(sample: zenoh.Sample) -> None:
+        if sample.kind != zenoh.SampleKind.PUT:
+            return
+        sink(Received(str(sample.key_expr), typename, sample.payload.to_bytes(),
+                      _schema_text(sample.encoding), time.time_ns()))
+
+    return session.declare_subscriber(key, on_sample)
+
+
+class LatestSlot(Generic[T]):
+    """Thread-safe holder of the newest value (e.g. the latest joint state).
+
+    ``put`` never blocks beyond a short lock hold; ``seq`` counts puts so a consumer can tell a
+    new value from the one it already used.
+    """
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._value: T | None = None
+        self._seq = 0
+
+    def put(self, value: T) -> None:
+        """Replace the held value."""
+        with self._lock:
+            self._value = value
+            self._seq += 1
+
+    def get(self) -> tuple[int, T | None]:
+        """``(seq, value)``; ``(0, None)`` before the first put."""
+        with self._lock:
+            return self._seq, self._value
+
+    def get_newer(self, seen_seq: int) -> tuple[int, T] | None:
+        """``(seq, value)`` if a value newer than ``seen_seq`` arrived, else None."""
+        with self._lock:
+            if self._seq > seen_seq:
+                return self._seq, self._value  # type: ignore[return-value]
+            return None
+
+    @property
+    def seq(self) -> int:
+        """Number of values put so far."""
+        with self._lock:
+            return self._seq
+
+
+class RingBuffer(Generic[T]):
+    """Bounded thread-safe FIFO that drops the oldest item when full and counts the drops.
+
+    Args:
+        capacity: maximum number of held items (>= 1).
+        notify: optional non-blocking callable run after each put, outside the lock (e.g.
+            ``lambda: loop.call_soon_threadsafe(event.set)``).
+    """
+
+    def __init__(self, capacity: int, notify: Callable[[], None] | None = None) -> None:
+        if not isinstance(capacity, int) or capacity < 1:
+            raise ValueError(f"capacity {capacity!r} must be an integer >= 1")
+        self.capacity = capacity
+        self._items: collections.deque[T] = collections.deque()
+        self._lock = threading.Lock()
+        self._notify = notify
+        self.received = 0
+        self.dropped = 0
+
+    def put(self, item: T) -> None:
+        """Append ``item``; if full, the oldest item is dropped (and counted)."""
+        with self._lock:
+            if len(self._items) >= self.capacity:
+                self._items.popleft()
+                self.dropped += 1
+            self._items.append(item)
+            self.received += 1
+        if self._notify is not None:
+            self._notify()
+
+    def pop(self) -> T | None:
+        """The oldest item, or None when empty."""
+        with self._lock:
+            return self._items.popleft() if self._items else None
+
+    def drain(self) -> list[T]:
+        """All held items, oldest first; the buffer is empty afterwards."""
+        with self._lock:
+            items = list(self._items)
+            self._items.clear()
+            return items
+
+    def __len__(self) -> int:
+        with self._lock:
+            return len(self._items)
+
+
+def declare_alive(session: zenoh.Session, keys: Keys, node: str) -> zenoh.LivelinessToken:
+    """Declare the liveliness token ``<ns>/alive/<node>``.
+
+    Keep the returned token referenced: it vanishes when it is undeclared or garbage-collected,
+    or when the session closes or dies.
+    """
+    return session.liveliness().declare_token(keys.alive(node))
+
+
+class LivelinessWatcher:
+    """Tracks which nodes of a namespace hold a liveliness token.
+
+    Existing tokens are reported at declaration (``history=True``). ``on_change(node, alive)``,
+    if given, runs on a Zenoh thread and must not block.
+    """
+
+    def __init__(self, session: zenoh.Session, keys: Keys,
+                 on_change: Callable[[str, bool], None] | None = None) -> None:
+        self._keys = keys
+        self._cond = threading.Condition()
+        self._alive: set[str] = set()
+        self._lost: collections.Counter[str] = collections.Counter()
+        self._on_change = on_change
+        self._sub = session.liveliness().declare_subscriber(keys.alive_all, self._on_sample,
+                                                            history=True)
+
+    def _on_sample(self, sample: zenoh.Sample) -> None:
+        try:
+            node = self._keys.node_of(str(sample.key_expr))
+        except ProtocolError:
+            return
+        alive = sample.kind == zenoh.SampleKind.PUT
+        with self._cond:
+            if alive:
+                self._alive.add(node)
+            elif node in self._alive:
+                self._alive.discard(node)
+                self._lost[node] += 1
+            self._cond.notify_all()
+        if self._on_change is not None:
+            self._on_change(node, alive)
+
+    def alive(self, node: str) -> bool:
+        """Whether ``node`` currently holds its token."""
+        with self._cond:
+            return node in self._alive
+
+    def nodes(self) -> frozenset[str]:
+        """Every node currently alive."""
+        with self._cond:
+            return frozenset(self._alive)
+
+    def lost_count(self, node: str) -> int:
+        """How many times ``node``'s token disappeared."""
+        with self._cond:
+            return self._lost[node]
+
+    def wait(self, node: str, alive: bool = True, timeout_s: float = 5.0) -> bool:
+        """Block (not from a Zenoh callback) until ``node`` is alive (or gone); True if so."""
+        with self._cond:
+            return self._cond.wait_for(lambda: (node in self._alive) == alive, timeout=timeout_s)
+
+    def close(self) -> None:
+        """Undeclare the liveliness subscriber."""
+        self._sub.undeclare()
+
+
+def request(session: zenoh.Session, key: str, reply_typename: str, msg: Any | None = None,
+            request_typename: str = protocol.STRING, timeout_s: float = 2.0) -> list[Any]:
+    """Send a query on ``key`` and return the decoded replies (blocking; not from a callback).
+
+    Args:
+        msg: optional request message of ``request_typename`` (default ``std_msgs/String``).
+    Raises:
+        ProtocolError: a reply is malformed or is an error reply (its text is in the message).
+    """
+    kwargs: dict[str, Any] = {"timeout": timeout_s}
+    if msg is not None:
+        kwargs["payload"] = protocol.encode(request_typename, msg)
+        kwargs["encoding"] = encoding_for(request_typename)
+    replies = []
+    for rep in session.get(key, **kwargs):
+        if rep.ok is None:
+            raise ProtocolError(f"{key}: error reply: {rep.err.payload.to_bytes().decode(errors='replace')}")
+        sample = rep.ok
+        replies.append(protocol.decode(reply_typename, sample.payload.to_bytes(),
+                                       _schema_text(sample.encoding)))
+    return replies
+
+
+def reply(query: zenoh.Query, key: str, typename: str, msg: Any) -> None:
+    """Answer ``query`` with ``msg`` (validated, CDR, typed encoding) on ``key``."""
+    query.reply(key, protocol.encode(typename, msg), encoding=encoding_for(typename))

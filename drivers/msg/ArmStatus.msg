@@ -1,0 +1,19 @@
+# Status of the FR3 driver (or the twin's arm), published on <ns>/arm/status.
+std_msgs/Header header
+
+# libfranka RobotMode
+uint8 MODE_OTHER=0
+uint8 MODE_IDLE=1
+uint8 MODE_MOVE=2
+uint8 MODE_GUIDING=3
+uint8 MODE_REFLEX=4
+uint8 MODE_USER_STOPPED=5
+uint8 MODE_AUTOMATIC_ERROR_RECOVERY=6
+uint8 robot_mode
+
+string[] active_errors          # names of the libfranka error flags that are set, e.g. joint_velocity_violation
+bool fault_latched              # commands are refused until the arm/recover query succeeds
+string fault_text
+float32 control_command_success_rate   # libfranka RobotState, 0..1
+uint64 commands_received
+uint64 commands_rejected
