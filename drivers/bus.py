@@ -25,7 +25,7 @@ import re
 import threading
 import time
 from dataclasses import dataclass
-from typing import Any, Callable, Generic, Iterable, TypeVar
+from typing import Any, Callable, Generic, Iterable, Mapping, Protocol, TypeVar
 
 import zenoh
 
@@ -35,7 +35,7 @@ from .protocol import Keys, ProtocolError
 __all__ = [
     "endpoint", "open_session", "wait_for_peers", "encoding_for", "Publisher", "Received",
     "subscribe", "LatestSlot", "RingBuffer", "declare_alive", "LivelinessWatcher", "request",
-    "reply",
+    "reply", "SecuritySource",
 ]
 
 T = TypeVar("T")
@@ -51,8 +51,18 @@ def endpoint(port: int, host: str = "127.0.0.1") -> str:
     return f"tcp/{host}:{port}"
 
 
+class SecuritySource(Protocol):
+    """Anything that yields Zenoh config entries for authentication and access control, e.g.
+    ``oralscan.drivers.security.NodeSecurity`` or ``RouterSecurity``."""
+
+    def config_entries(self) -> Mapping[str, Any]:
+        """Dotted config path → JSON-serializable value."""
+        ...
+
+
 def open_session(listen: Iterable[str] = (), connect: Iterable[str] = (), mode: str = "peer",
-                 extra: dict[str, Any] | None = None) -> zenoh.Session:
+                 extra: dict[str, Any] | None = None,
+                 security: SecuritySource | None = None) -> zenoh.Session:
     """Open a Zenoh session with multicast scouting off and explicit endpoints.
 
     Args:
@@ -60,7 +70,9 @@ def open_session(listen: Iterable[str] = (), connect: Iterable[str] = (), mode: 
         connect: endpoints to connect to.
         mode: ``peer`` (default), ``client`` or ``router``.
         extra: further config entries, dotted path → value (JSON-serializable), e.g.
-            ``{"transport/auth/usrpwd/user": "runtime"}``.
+            ``{"transport/auth/usrpwd/user": "runtime"}``; applied last.
+        security: TLS / user-password / ACL entries (``NodeSecurity`` for a node,
+            ``RouterSecurity`` for the router; see ``docs/security.md``), applied before ``extra``.
     """
     listen, connect = tuple(listen), tuple(connect)
     if mode not in _MODES:
@@ -75,6 +87,8 @@ def open_session(listen: Iterable[str] = (), connect: Iterable[str] = (), mode: 
         "listen/endpoints": list(listen),
         "connect/endpoints": list(connect),
     }
+    if security is not None:
+        entries.update(security.config_entries())
     entries.update(extra or {})
     for key, value in entries.items():
         config.insert_json5(key, json.dumps(value))

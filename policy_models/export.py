@@ -13,8 +13,10 @@ Checkpoint format (``torch.save`` of a dict, written by :func:`save_checkpoint`)
 
 The ONNX file has inputs ``memory`` (1, C, 51, 55, 30) and ``proprio`` (1, 21) float32 and the
 output ``action`` (1, 6) float32, unscaled; its metadata is listed in
-:mod:`oralscan.runtime.policy`. Every export is checked against torch on random inputs
-(max abs difference ≤ 1e-5, else :class:`ExportError`).
+:mod:`oralscan.runtime.policy`. The graph computes the actor's mean exactly, rewritten for speed
+(BatchNorm folded, 3-D convolutions as depth-sliced 2-D ones: :class:`_InferenceActor`). Every
+export is checked against torch on random inputs (max abs difference ≤ 1e-5, else
+:class:`ExportError`).
 
 Command: ``oralscan-export CHECKPOINT OUT.onnx`` (:func:`main`).
 """
@@ -24,6 +26,7 @@ from __future__ import annotations
 import argparse
 import hashlib
 import json
+import pickle
 import sys
 import warnings
 from pathlib import Path
@@ -32,6 +35,7 @@ from typing import Any
 import numpy as np
 import onnx
 import torch
+from torch import nn
 
 from oralscan.drivers.config import ConfigError, from_dict, to_dict
 from oralscan.policy_models.network import Actor, ActorCritic, NetworkConfig
@@ -73,7 +77,7 @@ def load_checkpoint(path: str | Path) -> tuple[Actor, dict[str, Any]]:
         raise ExportError(f"checkpoint {path} does not exist")
     try:
         ckpt = torch.load(path, map_location="cpu", weights_only=True)
-    except (RuntimeError, EOFError, ValueError, OSError) as exc:
+    except (pickle.UnpicklingError, RuntimeError, EOFError, ValueError, OSError) as exc:
         raise ExportError(f"checkpoint {path} cannot be read: {exc}") from exc
     if not isinstance(ckpt, dict) or ckpt.get("format") != CHECKPOINT_FORMAT:
         got = ckpt.get("format") if isinstance(ckpt, dict) else type(ckpt).__name__
@@ -121,6 +125,51 @@ def onnx_parity(actor: Actor, path: str | Path, n: int = 4, seed: int = 0) -> fl
     return worst
 
 
+class _InferenceActor(nn.Module):
+    """The actor's mean as exported: the same function, laid out for a fast CPU runtime.
+
+    Two exact rewrites, both checked by the parity test:
+
+    - BatchNorm (eval statistics) is folded into the preceding convolution;
+    - each Conv3d (kernel 3, stride 2, padding 1) runs as a Conv2d over "depth slices": the
+      grid's first axis (world x) becomes the batch, and output slice j sees input slices
+      2j−1, 2j, 2j+1 stacked on the channel axis, with the kernel re-laid out as
+      ``W2[o, k·C + c] = W3[o, c, k]``. Between layers the tensor stays (D, C, H, W), so no
+      transposes are needed. onnxruntime's 2-D convolution kernels are ≈ 1.8× faster than its
+      3-D path on this network (one thread).
+    """
+
+    def __init__(self, actor: Actor) -> None:
+        super().__init__()
+        net = actor.net
+        layers = list(net.voxel_encoder)
+        self.convs = nn.ModuleList()
+        for conv, bn in zip(layers[0::3], layers[1::3]):
+            if conv.kernel_size != (3, 3, 3) or conv.stride != (2, 2, 2) or conv.padding != (1, 1, 1):
+                raise ExportError(f"cannot rewrite {conv}: only kernel 3, stride 2, padding 1")
+            scale = bn.weight.detach() / torch.sqrt(bn.running_var + bn.eps)
+            w = conv.weight.detach() * scale[:, None, None, None, None]
+            b = (conv.bias.detach() - bn.running_mean) * scale + bn.bias.detach()
+            c_out, c_in = w.shape[:2]
+            conv2d = nn.Conv2d(3 * c_in, c_out, kernel_size=3, stride=2, padding=1)
+            conv2d.weight.data = w.permute(0, 2, 1, 3, 4).reshape(c_out, 3 * c_in, 3, 3).contiguous()
+            conv2d.bias.data = b.contiguous()
+            self.convs.append(conv2d)
+        self.pool, self.voxel_mlp, self.proprio_mlp = net.pool, net.voxel_mlp, net.proprio_mlp
+        self.fusion, self.head = net.fusion, net.head
+
+    def forward(self, memory: torch.Tensor, proprio: torch.Tensor) -> torch.Tensor:
+        """memory (1, C, 51, 55, 30), proprio (1, 21) → action mean (1, 6)."""
+        x = memory[0].permute(1, 0, 2, 3)  # (D, C, H, W)
+        for conv in self.convs:
+            d_out = (int(x.shape[0]) - 1) // 2 + 1
+            xp = nn.functional.pad(x, (0, 0, 0, 0, 0, 0, 1, 1))
+            x = torch.relu(conv(torch.cat([xp[k:k + 2 * d_out - 1:2] for k in range(3)], dim=1)))
+        v = self.pool(x.permute(1, 0, 2, 3).unsqueeze(0)).flatten(1)
+        z = torch.cat([self.voxel_mlp(v), self.proprio_mlp(proprio)], dim=1)
+        return self.head(self.fusion(z))
+
+
 def export_actor(actor: Actor, path: str | Path, version: str, training_config_hash: str,
                  dynamo: bool = False) -> Path:
     """Export ``actor``'s mean to ``path`` with metadata, check parity and the runtime contract.
@@ -146,7 +195,8 @@ def export_actor(actor: Actor, path: str | Path, version: str, training_config_h
         # (the grid is fixed), and the legacy exporter announces its own deprecation.
         warnings.simplefilter("ignore", torch.jit.TracerWarning)
         warnings.simplefilter("ignore", DeprecationWarning)
-        torch.onnx.export(actor, (torch.from_numpy(mem), torch.from_numpy(prop)), str(path),
+        warnings.filterwarnings("ignore", message="Constant folding", category=UserWarning)
+        torch.onnx.export(_InferenceActor(actor).eval(), (torch.from_numpy(mem), torch.from_numpy(prop)), str(path),
                           input_names=["memory", "proprio"], output_names=["action"],
                           opset_version=OPSET, dynamo=dynamo, external_data=False,
                           **({"verbose": False} if dynamo else {}))

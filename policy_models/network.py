@@ -14,9 +14,10 @@ the six action dimensions ("state-independent scalar standard deviation initiali
 stored as ``log_std`` = 0. BatchNorm only in the voxel encoder; no observation normalisation.
 
 Pooling is :class:`AdaptiveAvgPool3dExplicit`: the bins of ``nn.AdaptiveAvgPool3d`` (start
-``floor(i·L/n)``, end ``ceil((i+1)·L/n)``) written as slices and means, because torch's ONNX
-exporter cannot export adaptive pooling whose input size is not a multiple of the output size
-(7 × 7 × 4 → 2 × 2 × 2 here). ``tests/test_network_export.py`` proves it equal to the torch op.
+``floor(i·L/n)``, end ``ceil((i+1)·L/n)``) written out — as one average pool where the bins are
+uniform (7 × 7 × 4 → 2 × 2 × 2: kernel (4, 4, 2), stride (3, 3, 2)), else as slices and means —
+because torch's ONNX exporter cannot export adaptive pooling whose input size is not a multiple
+of the output size. ``tests/test_network_export.py`` proves it equal to the torch op.
 """
 
 from __future__ import annotations
@@ -51,6 +52,11 @@ class NetworkConfig:
 class AdaptiveAvgPool3dExplicit(nn.Module):
     """``nn.AdaptiveAvgPool3d(out)`` as explicit bins (exportable to ONNX for any input size).
 
+    Bin i of an axis of length L spans [floor(i·L/out), ceil((i+1)·L/out)). When every axis's
+    bins have one length and one spacing (always so for out = 2: kernel ceil(L/2), stride
+    floor(L/2)), that is a plain average pool (one ONNX AveragePool); otherwise each bin is a
+    slice and a mean.
+
     Input (N, C, D, H, W) → output (N, C, out, out, out).
     """
 
@@ -59,16 +65,29 @@ class AdaptiveAvgPool3dExplicit(nn.Module):
         self.out = out
 
     @staticmethod
-    def _bins(length: int, out: int) -> list[tuple[int, int]]:
+    def bins(length: int, out: int) -> list[tuple[int, int]]:
+        """[(start, end)] of the ``out`` bins over ``length`` (adaptive pooling's edges)."""
         return [(math.floor(i * length / out), math.ceil((i + 1) * length / out)) for i in range(out)]
 
+    @staticmethod
+    def _uniform(bins: list[tuple[int, int]]) -> tuple[int, int] | None:
+        """(kernel, stride) if the bins are equally long and equally spaced, else None."""
+        kernel = {e - s for s, e in bins}
+        stride = {b[0] - a[0] for a, b in zip(bins[:-1], bins[1:])} or {1}
+        return (kernel.pop(), stride.pop()) if len(kernel) == 1 and len(stride) == 1 else None
+
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        d, h, w = (int(s) for s in x.shape[-3:])
+        sizes = [int(s) for s in x.shape[-3:]]
+        axes = [self.bins(n, self.out) for n in sizes]
+        uniform = [self._uniform(b) for b in axes]
+        if all(u is not None for u in uniform):
+            return nn.functional.avg_pool3d(x, kernel_size=tuple(u[0] for u in uniform),
+                                            stride=tuple(u[1] for u in uniform))
         planes = []
-        for d0, d1 in self._bins(d, self.out):
+        for d0, d1 in axes[0]:
             rows = []
-            for h0, h1 in self._bins(h, self.out):
-                cols = [x[..., d0:d1, h0:h1, w0:w1].mean(dim=(-3, -2, -1)) for w0, w1 in self._bins(w, self.out)]
+            for h0, h1 in axes[1]:
+                cols = [x[..., d0:d1, h0:h1, w0:w1].mean(dim=(-3, -2, -1)) for w0, w1 in axes[2]]
                 rows.append(torch.stack(cols, dim=-1))
             planes.append(torch.stack(rows, dim=-2))
         return torch.stack(planes, dim=-3)

@@ -25,7 +25,8 @@ becomes free when any of its (s+1)³ lattice points is in free space. The scanne
 denser than the voxels (≈ 0.1 mm apart at 11.5 mm versus 2 mm voxels), so this is the set of
 voxels the rays cross up to a sliver at the frustum walls. The exact Amanatides–Woo traversal in
 ``tests/test_memory.py`` is the reference: the two agree on ≥ 99.5 % of voxels over random
-scenes and exactly on occupied voxels. Everything is vectorised numpy (releases the GIL); no
+scenes (measured 99.93–99.97 % of the grid, ≈ 98 % of the voxels either marks) and exactly on
+occupied voxels. Everything is vectorised numpy (releases the GIL); no
 per-ray Python loop.
 
 Accumulated cloud: a point is kept when it is the first to fall into its fine cell of
@@ -50,6 +51,7 @@ UNKNOWN, FREE, OCCUPIED = 0, 1, 2
 """Voxel states; also the channel index of each state in the one-hot tensor."""
 
 _FLOOR_OFFSET = 1048576.0  # fine cells (2**20); see TriStateMemory.update
+_MAX_REACH = 100.0  # m; a camera farther from the grid is a bad pose (and would overflow the cell maths)
 
 
 @dataclass(frozen=True)
@@ -57,7 +59,7 @@ class MemoryConfig:
     """Tri-state memory settings."""
 
     cloud_voxel: float = param(0.00025, lo=1e-5, hi=0.002, unit="m",
-                               doc="fine cell of the accumulated cloud; voxel_size / cloud_voxel must be a power of two")
+                               doc="fine cell of the accumulated cloud; voxel_size / cloud_voxel: a power of two")
     lattice_subdivisions: int = param(2, lo=1, hi=4,
                                       doc="free-space sample points per voxel edge (spacing voxel/s)")
     depth_min: float = param(DEPTH_MIN, lo=0.0, hi=0.1, unit="m", doc="nearest valid depth")
@@ -223,6 +225,8 @@ class TriStateMemory:
         R, t = T[:3, :3], T[:3, 3]
         if np.abs(R @ R.T - np.eye(3)).max() > 1e-6:
             raise ValueError("T_world_camera has a non-orthonormal rotation")
+        if np.abs(t - self._origin).max() > _MAX_REACH:
+            raise ValueError(f"T_world_camera position {t.tolist()} m is more than {_MAX_REACH} m from the grid")
 
         flat = depth.ravel()
         n_nan = int(np.count_nonzero(np.isnan(flat)))

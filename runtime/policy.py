@@ -38,6 +38,7 @@ from pathlib import Path
 import numpy as np
 
 from oralscan.drivers.config import param
+from oralscan.runtime.memory import OCCUPIED
 from oralscan.runtime.observation import OBS_SPEC, ObservationSpec
 
 __all__ = ["PolicyError", "Policy", "OnnxPolicyConfig", "OnnxPolicy", "spec_metadata",
@@ -49,8 +50,8 @@ REQUIRED_METADATA = (
     "oralscan.proprio_layout", "oralscan.action_scale", "oralscan.action_frame",
     "oralscan.memory_encoding", "oralscan.policy_version", "oralscan.training_config_hash",
 )
-ENCODINGS = {"tristate": None, "binary": 2}
-"""Memory encodings: None = all channels, an int = only that channel (occupied = 2)."""
+ENCODINGS = {"tristate": None, "binary": OCCUPIED}
+"""Memory encodings: None = all channels, an int = only that channel (the occupied one)."""
 
 
 class PolicyError(RuntimeError):
@@ -108,7 +109,7 @@ def _same_numbers(a: str, b: str) -> bool:
 class OnnxPolicyConfig:
     """onnxruntime settings for the policy."""
 
-    intra_op_threads: int = param(1, lo=1, hi=64, doc="threads inside one operator (1: leave the cores to the control loop)")
+    intra_op_threads: int = param(1, lo=1, hi=64, doc="threads per operator (1 leaves cores to the control loop)")
     inter_op_threads: int = param(1, lo=1, hi=64, doc="threads across operators")
 
 
@@ -197,7 +198,8 @@ class OnnxPolicy(Policy):
         if memory.shape != self.spec.memory_shape or memory.dtype != np.float32:
             raise PolicyError(f"memory must be float32 {self.spec.memory_shape}, got {memory.dtype} {memory.shape}")
         if proprio.shape != (self.spec.proprio_dim,) or proprio.dtype != np.float32:
-            raise PolicyError(f"proprio must be float32 ({self.spec.proprio_dim},), got {proprio.dtype} {proprio.shape}")
+            raise PolicyError(f"proprio must be float32 ({self.spec.proprio_dim},), "
+                              f"got {proprio.dtype} {proprio.shape}")
         m = memory[None] if self._channel is None else memory[None, self._channel:self._channel + 1]
         out = self._session.run(["action"], {"memory": m, "proprio": proprio[None]})[0]
         return np.asarray(out[0], dtype=np.float64)

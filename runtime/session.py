@@ -47,7 +47,7 @@ from oralscan.runtime.observation import (OBS_SPEC, DepthFrame, build_proprio, c
                                           check_intrinsics)
 from oralscan.runtime.policy import Policy
 from oralscan.runtime.pose_history import (CapturePoseResolver, DropCounter, ForwardKinematics,
-                                           JointStateHistory, StampError)
+                                           JointStateHistory)
 from oralscan.runtime.workspace import WorkspaceConfig, clamp_to_workspace
 
 __all__ = ["GateConfig", "GateState", "DecisionGate", "SessionConfig", "SessionError", "StepRecord",
@@ -136,7 +136,7 @@ class SessionConfig:
 
     horizon: int = param(150, lo=1, hi=100_000, doc="decisions per scan before the 'horizon' termination")
     action_clip: float = param(1.0, lo=0.01, hi=100.0,
-                               doc="raw actions are clipped to ±this before scaling (1: ≤ 1 cm, ≤ 0.04 rad per step)")
+                               doc="raw actions clipped to ±this before scaling (1: ≤ 1 cm, ≤ 0.04 rad a step)")
     far_distance: float = param(0.05, lo=0.001, hi=1.0, unit="m",
                                 doc="TCP farther than this from every occupied voxel counts toward 'far'")
     far_patience: int = param(3, lo=1, hi=10_000, doc="consecutive far decisions that end the scan")
@@ -273,17 +273,13 @@ class ScanSession:
         depth = check_depth(frame.depth)
         K = check_intrinsics(frame.K)
         t0 = time.perf_counter()
-        if self.last_record is not None and int(frame.stamp_ns) <= self.last_record.frame_stamp_ns:
-            self.drops.count("out_of_order")
-            return None
         captured = self._resolver.resolve(history, frame.stamp_ns, self.drops)
         if captured is None:
             return None
-        try:
-            now = history.latest()
-        except StampError as exc:  # the history was emptied between the two reads
-            self.drops.count(exc.reason)
+        if self.last_record is not None and int(frame.stamp_ns) <= self.last_record.frame_stamp_ns:
+            self.drops.count("out_of_order")
             return None
+        now = history.latest()  # exists: the capture stamp was bracketed
         ws = self.workspace
         T_tcp = self.tcp_pose(now.q)
         proprio = build_proprio(now.q, now.dq, T_tcp, ws.centre_array)

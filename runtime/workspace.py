@@ -24,7 +24,7 @@ class WorkspaceConfig:
     """Workspace geometry (defaults: the paper's 51 × 55 × 30 grid of 2 mm voxels, d_out 0.08 m)."""
 
     centre: tuple[float, float, float] = param(
-        (0.5, 0.0, 0.2), lo=-2.0, hi=2.0, unit="m",
+        (0.45, 0.0, 0.2), lo=-2.0, hi=2.0, unit="m",
         doc="dental centre (centre of the crowns' bounding box) in world; the memory grid's centre")
     grid_shape: tuple[int, int, int] = param(
         (51, 55, 30), lo=1, hi=512, doc="memory grid voxel counts along world x, y, z")

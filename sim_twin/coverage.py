@@ -12,8 +12,9 @@ from covering the opposite face.
 
 Per update (exact, no approximation): (1) candidates are uncovered, gated samples inside the
 frame's bounding box ± τ; (2) a candidate whose fine cell (edge τ/√3, diagonal τ) holds a point
-is covered; (3) one with no point in its 27 coarse cells (edge τ) is not; (4) the rest are
-resolved by exact distances to the points of their 27 coarse cells (points sorted by cell).
+is covered; (3) the rest are resolved by exact distances to the points in the 2 × 2 × 2 block
+of coarse cells (edge 2τ) that contains the sample's τ-ball (points bucketed by a counting
+table per frame).
 """
 
 from __future__ import annotations

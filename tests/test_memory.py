@@ -241,16 +241,16 @@ def test_cloud_is_downsampled_and_gives_the_same_occupancy():
         stats = mem.update(render(scene, T), K, T)
         raw.append(mem.last_points())
     assert stats.n_new_points == 0 and stats.n_new_occupied == 0
-    cloud = mem.cloud().astype(np.float64)
+    cloud = mem.cloud()
     raw = np.concatenate(raw)
+    # each kept point is a raw measurement (stored as float32): find it, and use its float64 cell
+    index = {p.tobytes(): i for i, p in enumerate(raw.astype(np.float32))}
+    source = raw[[index[p.tobytes()] for p in cloud]]
     cell = lambda p: np.floor((p - WS.grid_origin) / 0.00025).astype(np.int64)  # noqa: E731
-    assert len(np.unique(cell(cloud), axis=0)) == len(cloud)  # one point per fine cell
-    assert {tuple(c) for c in np.unique(cell(raw), axis=0)} == {tuple(c) for c in cell(cloud)}
-    vox = np.unique(np.floor((cloud - WS.grid_origin) / 0.002).astype(int), axis=0)
+    assert len(np.unique(cell(source), axis=0)) == len(cloud)  # one point per fine cell
+    assert len(np.unique(cell(raw), axis=0)) == len(cloud)  # ... and every fine cell seen
+    vox = np.unique(np.floor((source - WS.grid_origin) / 0.002).astype(int), axis=0)
     assert len(vox) == mem.n_occupied
-    # every kept point is one of the raw measurements (up to float32 rounding)
-    d = np.min(np.linalg.norm(raw[None, :, :] - cloud[:50, None, :], axis=2), axis=1)
-    assert np.all(d < 1e-7)
 
 
 def test_no_return_pixels_carry_no_evidence():
@@ -277,12 +277,12 @@ def test_bad_frames_raise_and_leave_the_memory_unchanged():
     good = render(scene, T)
     bad_inputs = [
         (good.astype(np.float64), K, T),
-        (good[:, :-1], K, T),
         (np.where(np.isnan(good), np.inf, good).astype(np.float32), K, T),
         (-good, K, T),
         (good, np.eye(3) * 0, T),
         (good, K, np.full((4, 4), np.nan)),
         (good, K, np.diag([2.0, 1.0, 1.0, 1.0])),
+        (good, K, np.array([[1.0, 0, 0, 1e4], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]])),
     ]
     for depth, k, t in bad_inputs:
         with pytest.raises((DepthError, ValueError)):

@@ -1,6 +1,5 @@
 """The paper's actor–critic, the explicit adaptive pooling, ONNX export and the checkpoint command."""
 
-import numpy as np
 import onnx
 import pytest
 import torch
@@ -41,7 +40,7 @@ def test_network_follows_the_paper_table():
     assert model.actor.net.head.out_features == 6 and model.critic.net.head.out_features == 1
     actor_params = {id(p) for p in model.actor.parameters()}
     assert not actor_params & {id(p) for p in model.critic.parameters()}  # separate parameters
-    assert model.actor.log_std.numel() == 1 and float(model.actor.log_std.exp()) == 1.0
+    assert model.actor.log_std.numel() == 1 and float(model.actor.log_std.detach().exp()) == 1.0
     mem, prop = torch.zeros(2, 3, 51, 55, 30), torch.zeros(2, 21)
     mem[:, 0] = 1
     assert model.actor(mem, prop).shape == (2, 6) and model.critic(mem, prop).shape == (2,)
@@ -74,6 +73,7 @@ def test_export_parity_and_metadata(tmp_path):
     assert all(n.op_type != "AdaptiveAvgPool3d" for n in g.node)
 
 
+@pytest.mark.slow  # the torch.export-based exporter takes ~4 s
 def test_dynamo_exporter_gives_the_same_model(tmp_path):
     model = _perturbed_actor(seed=4)
     path = export_actor(model.actor, tmp_path / "d.onnx", "test-dyn", "1" * 64, dynamo=True)

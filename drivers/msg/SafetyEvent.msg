@@ -23,6 +23,7 @@ uint8 REACTION_FAULT=3
 uint8 REACTION_REJECT=4
 
 uint8 rule
+string rule_name                # the supervisor's rule name (oralscan.runtime.safety.Rule), e.g. tcp_speed
 uint8 reaction
 string detail                   # human-readable, names the value and the limit
 float64 value                   # offending value in SI units (0 when not applicable)

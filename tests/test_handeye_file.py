@@ -6,7 +6,7 @@ import tomllib
 import numpy as np
 import pytest
 
-from oralscan.calibration.calibration_file import (
+from oralscan.runtime.handeye_file import (
     CalibrationError, CalibrationResiduals, HandEyeCalibration, NominalBounds,
     check_against_nominal, load_calibration, load_checked_calibration, nominal_T_flange_scanner,
     write_calibration)

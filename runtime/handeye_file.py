@@ -41,7 +41,7 @@ import numpy as np
 from oralscan.drivers.config import ConfigError, from_dict, param, to_dict
 from oralscan.drivers.fr3 import description
 
-from .handeye import make_pose, matrix_from_quat, pose_error, quat_from_matrix
+from oralscan.drivers.transforms import make_pose, matrix_from_quat, pose_error, quat_from_matrix
 
 __all__ = ["CalibrationError", "MountTransform", "CalibrationResiduals", "HandEyeCalibration",
            "NominalBounds", "write_calibration", "load_calibration", "check_against_nominal",

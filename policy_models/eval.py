@@ -1,0 +1,471 @@
+"""``oralscan-eval``: the paper's comparison, rerun on the twin with lockstep rollouts.
+
+Usage::
+
+    oralscan-eval --policy dense-sweep --policy nbv-volumetric --policy nbv-frontier \\
+                  --policy random-net --jaws held-out --episodes 10 --jobs 2 --out eval_out
+
+Policies: ``onnx:FILE`` (an exported policy, run by :class:`~oralscan.runtime.policy.OnnxPolicy`),
+``random-net[:SEED]`` (a randomly initialised actor exported to ONNX first, the floor),
+``dense-sweep``, ``nbv-volumetric``, ``nbv-frontier`` (:mod:`oralscan.policy_models.baselines`)
+and ``hold`` (never moves). Jaws: ``held-out`` | ``train`` (generator seeds) or a folder of
+Teeth3DS files; episode i scans jaw i mod (number of jaws) with scanner-noise seed ``seed + i``.
+
+Every episode is one :class:`~oralscan.sim_twin.rollout.LockstepRollout` run; its metrics are
+the appendix's (:mod:`oralscan.sim_twin.metrics`): CD, Avg. Cov., q_T^0.1, normalised AUC over the
+horizon, success (q_T^0.1 ≥ 0.85), executed steps, termination (success / horizon / far).
+
+Output (``--out``): ``report.json`` (settings, every episode, aggregates, the paper's rows),
+``report.md``, ``eval_coverage.png`` (mean c̄ over steps per policy, held after termination as
+the AUC holds it, with the min–max band), ``episodes/<policy>/<jaw>.npz`` (final
+reconstruction and histories: :func:`recompute_metrics` recomputes the numbers from it) and,
+with ``--mcap``, ``mcap/<policy>/<jaw>.mcap``. The main-table and termination-table rows are
+printed side by side for all policies with the paper's numbers as reference rows. Episodes run
+in parallel on ``--jobs`` processes (spawn); a progress line goes to stderr.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import multiprocessing as mp
+import os
+import sys
+import time
+from dataclasses import asdict, dataclass, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from oralscan.drivers.config import ConfigError, to_dict
+from oralscan.runtime.policy import OnnxPolicy, Policy, PolicyError
+from oralscan.runtime.session import SessionConfig
+from oralscan.sim_twin.coverage import CoverageConfig
+from oralscan.sim_twin.jaws import HELD_OUT_SEEDS, TRAIN_SEEDS, JawModel, ReferenceSurfaces, jaws_from_spec
+from oralscan.sim_twin.metrics import EpisodeMetrics, episode_metrics
+from oralscan.sim_twin.rollout import EpisodeResult, LockstepRollout, RolloutConfig
+
+__all__ = ["PAPER_MAIN", "PAPER_TERMINATION", "JawRef", "EvalSettings", "parse_policy", "jaw_refs",
+           "make_policy", "run_episode", "aggregate", "format_tables", "recompute_metrics",
+           "evaluate", "main"]
+
+BASELINES = ("dense-sweep", "nbv-volumetric", "nbv-frontier", "hold")
+
+PAPER_MAIN: dict[str, dict[str, Any]] = {
+    "dense-sweep": {"method": "Anatomy-Guided Dense Sweep", "cd": 0.00784, "avg_cov": 47.28, "q10": 3.79,
+                    "auc": 0.3754, "success": "0 / 10"},
+    "nbv-volumetric": {"method": "Volumetric Information-Gain NBV", "cd": 0.02830, "avg_cov": 21.73,
+                       "q10": 0.00, "auc": 0.1949, "success": "0 / 10"},
+    "nbv-frontier": {"method": "Surface-Frontier NBV", "cd": 0.02166, "avg_cov": 21.69, "q10": 0.00,
+                     "auc": 0.1974, "success": "0 / 10"},
+    "coverage-only": {"method": "Coverage Completion Only", "cd": 0.01146, "avg_cov": 71.89, "q10": 2.61,
+                      "auc": 0.5183, "success": "0 / 10"},
+    "full-reward": {"method": "Full Reward (RobOralScan)", "cd": 0.00838, "avg_cov": 92.58, "q10": 88.45,
+                    "auc": 0.6674, "success": "8 / 10"},
+}
+"""The paper's main table (10 held-out jaws; CD in its units, coverages in %)."""
+
+PAPER_TERMINATION: dict[str, dict[str, Any]] = {
+    "full-reward": {"method": "Full Reward (RobOralScan)", "steps": 25.7, "success": "8 / 10",
+                    "horizon": "0 / 10", "far": "2 / 10"},
+    "coverage-only": {"method": "Coverage Completion Only", "steps": 14.9, "success": "0 / 10",
+                      "horizon": "0 / 10", "far": "10 / 10"},
+}
+"""The paper's termination diagnostics (it gives none for the scripted baselines)."""
+
+
+@dataclass(frozen=True)
+class JawRef:
+    """How a worker builds one jaw: ``seed`` + ``arch`` (generator) or ``path`` (Teeth3DS .obj)."""
+
+    jaw_id: str
+    arch: str
+    seed: int | None = None
+    path: str | None = None
+
+    def build(self) -> JawModel:
+        """The jaw model."""
+        spec = [self.seed] if self.seed is not None else Path(self.path)
+        return next(iter(jaws_from_spec(spec, arch=self.arch)))
+
+
+@dataclass(frozen=True)
+class EvalSettings:
+    """Everything that makes two evaluations comparable (all of it goes into the report)."""
+
+    horizon: int
+    tau_cov: float
+    jaws: str
+    arch: str
+    episodes: int
+    seed: int
+    mujoco: bool
+    reference_spacing: float
+
+    def rollout_config(self, episode: int) -> RolloutConfig:
+        """The rollout settings of episode ``episode``."""
+        return RolloutConfig(session=SessionConfig(horizon=self.horizon),
+                             coverage=CoverageConfig(tau_cov=self.tau_cov, gate="none"),
+                             mujoco=self.mujoco, seed=self.seed + episode,
+                             reference_spacing=self.reference_spacing)
+
+
+def parse_policy(text: str) -> tuple[str, str | None]:
+    """(kind, argument) of a ``--policy`` value; raises ValueError naming the bad value."""
+    if text in BASELINES:
+        return text, None
+    if text.startswith("onnx:") and len(text) > 5:
+        return "onnx", text[5:]
+    if text == "random-net" or text.startswith("random-net:"):
+        arg = text.partition(":")[2] or "0"
+        if not arg.isdigit():
+            raise ValueError(f"--policy {text!r}: the seed after random-net: must be a non-negative integer")
+        return "random-net", arg
+    raise ValueError(f"--policy {text!r}: expected onnx:FILE, random-net[:SEED] or one of {', '.join(BASELINES)}")
+
+
+def jaw_refs(spec: str, arch: str = "lower") -> list[JawRef]:
+    """The jaws of ``spec`` ("held-out", "train" or a folder of Teeth3DS files), in order."""
+    seeds = {"held-out": HELD_OUT_SEEDS, "train": TRAIN_SEEDS}.get(spec)
+    if seeds is not None:
+        return [JawRef(f"gen{s:05d}_{arch}", arch, seed=int(s)) for s in seeds]
+    folder = Path(spec)
+    if not folder.is_dir():
+        raise ValueError(f"--jaws {spec!r}: expected held-out, train or an existing folder of Teeth3DS files")
+    files = sorted(folder.rglob(f"*_{arch}.obj"))
+    if not files:
+        raise ValueError(f"--jaws {spec!r}: no '*_{arch}.obj' files under the folder")
+    return [JawRef(p.stem, arch, path=str(p)) for p in files]
+
+
+def make_policy(label: str, kind: str, arg: str | None, rollout: LockstepRollout) -> Policy:
+    """Build a policy for one episode (scripted ones get the rollout's jaw placement and workspace)."""
+    from oralscan.policy_models.baselines import (DenseSweepPolicy, FrontierNBVPolicy, HoldPolicy,
+                                                  VolumetricNBVPolicy)
+    ws = rollout.cfg.workspace
+    if kind == "onnx":
+        return OnnxPolicy(arg)
+    if kind == "dense-sweep":
+        return DenseSweepPolicy(rollout.jaw, rollout.T_world_jaw, ws, rollout.kinematics)
+    if kind == "nbv-volumetric":
+        return VolumetricNBVPolicy(ws, rollout.kinematics)
+    if kind == "nbv-frontier":
+        return FrontierNBVPolicy(ws, rollout.kinematics)
+    if kind == "hold":
+        return HoldPolicy()
+    raise ValueError(f"policy {label!r}: unknown kind {kind!r}")
+
+
+# ------------------------------------------------------------------------------------ episodes
+_CACHE: dict[str, Any] = {}
+
+
+def _rollout(jaw: JawRef, cfg: RolloutConfig) -> LockstepRollout:
+    """The rollout for ``jaw`` (the last jaw's is kept per process: tasks come jaw by jaw)."""
+    key = (jaw, cfg.reference_spacing, cfg.mujoco)
+    if _CACHE.get("key") != key:
+        _CACHE["key"], _CACHE["rollout"] = key, LockstepRollout(jaw.build(), cfg)
+    rollout = _CACHE["rollout"]
+    rollout.cfg = cfg       # per-episode seed; geometry settings are part of the cache key
+    return rollout
+
+
+def _slug(text: str) -> str:
+    return "".join(ch if ch.isalnum() or ch in "-_." else "_" for ch in text)
+
+
+def run_episode(task: dict[str, Any]) -> dict[str, Any]:
+    """One episode (a picklable task → a picklable row); the worker function of the pool.
+
+    Task keys: label, kind, arg (the policy), jaw (:class:`JawRef`), episode (index),
+    settings (:class:`EvalSettings`), out (folder), mcap (bool).
+    """
+    settings: EvalSettings = task["settings"]
+    cfg = settings.rollout_config(task["episode"])
+    rollout = _rollout(task["jaw"], cfg)
+    policy = make_policy(task["label"], task["kind"], task["arg"], rollout)
+    out = Path(task["out"])
+    name = f"{task['episode']:03d}_{_slug(task['jaw'].jaw_id)}"
+    observer = None
+    if task["mcap"]:
+        from oralscan.policy_models.eval_mcap import McapObserver
+        observer = McapObserver(out / "mcap" / _slug(task["label"]) / f"{name}.mcap",
+                                {"jaw": task["jaw"].jaw_id, "policy": task["label"],
+                                 "horizon": str(settings.horizon), "tau_cov": repr(settings.tau_cov)})
+    try:
+        result = rollout.run(policy, task["label"], observer)
+    finally:
+        if observer is not None:
+            observer.close(rollout)
+    npz = result.save_npz(out / "episodes" / _slug(task["label"]) / f"{name}.npz")
+    return _row(result, task, npz.relative_to(out),
+                None if observer is None else observer.path.relative_to(out))
+
+
+def _row(r: EpisodeResult, task: dict[str, Any], npz: Path, mcap: Path | None) -> dict[str, Any]:
+    m = r.metrics
+    pt = r.policy_time_s * 1e3
+    return {
+        "policy": task["label"], "jaw": r.jaw_id, "episode": task["episode"], "seed": task["settings"].seed + task["episode"],
+        "cd": m.chamfer, "avg_cov": m.avg_coverage, "c_teeth": m.c_teeth, "c_adj_gum": m.c_adj_gum, "q10": m.q10,
+        "auc": m.auc, "success": m.success, "executed_steps": m.executed_steps, "termination": m.termination,
+        "horizon": m.horizon, "per_tooth": list(m.per_tooth), "tooth_ids": list(m.tooth_ids),
+        "c_bar": r.c_bar.tolist(), "policy_ms_median": float(np.median(pt)) if len(pt) else 0.0,
+        "policy_ms_p95": float(np.percentile(pt, 95)) if len(pt) else 0.0,
+        "policy_ms_max": float(np.max(pt)) if len(pt) else 0.0,
+        "sim_time_s": r.sim_time_s, "wall_time_s": r.wall_time_s, "ik_failures": r.ik_failures,
+        "clamped_steps": r.clamped_steps, "invalid_actions": r.invalid_actions, "contacts": r.contacts,
+        "reconstruction_points": int(len(r.reconstruction)), "npz": str(npz),
+        "mcap": None if mcap is None else str(mcap),
+    }
+
+
+def recompute_metrics(npz_path: str | Path, jaw: JawModel, reference_spacing: float = 0.0005) -> EpisodeMetrics:
+    """The appendix metrics recomputed from a saved episode (reconstruction + c̄ history) and
+    the jaw (its reference surfaces sampled again and placed by the saved ``T_world_jaw``)."""
+    with np.load(npz_path) as z:
+        ref = ReferenceSurfaces.from_jaw(jaw, spacing=reference_spacing).transformed(z["T_world_jaw"])
+        return episode_metrics(z["reconstruction"], ref, z["c_bar"], int(z["horizon"]), float(z["tau_cov"]),
+                               str(z["termination"]))
+
+
+# ------------------------------------------------------------------------------------ reports
+def aggregate(rows: list[dict[str, Any]], labels: list[str]) -> dict[str, dict[str, Any]]:
+    """Per policy: means of CD, Avg. Cov. (%), q_T^0.1 (%), AUC, executed steps; success and
+    termination counts; policy-time percentiles."""
+    out = {}
+    for label in labels:
+        rs = [r for r in rows if r["policy"] == label]
+        n = len(rs)
+        if n == 0:
+            continue
+        terms = [r["termination"] for r in rs]
+        cds = [r["cd"] for r in rs]
+        out[label] = {
+            "episodes": n, "cd": float(np.mean(cds)), "avg_cov": 100.0 * float(np.mean([r["avg_cov"] for r in rs])),
+            "q10": 100.0 * float(np.mean([r["q10"] for r in rs])), "auc": float(np.mean([r["auc"] for r in rs])),
+            "success": sum(bool(r["success"]) for r in rs), "executed_steps": float(np.mean([r["executed_steps"] for r in rs])),
+            "term_success": terms.count("success"), "term_horizon": terms.count("horizon"), "term_far": terms.count("far"),
+            "policy_ms_p95": float(np.max([r["policy_ms_p95"] for r in rs])),
+            "policy_ms_median": float(np.median([r["policy_ms_median"] for r in rs])),
+            "wall_time_s": float(np.sum([r["wall_time_s"] for r in rs])),
+        }
+    return out
+
+
+def _kind_of(label: str) -> str:
+    return label.partition(":")[0]
+
+
+def format_tables(agg: dict[str, dict[str, Any]], markdown: bool = False) -> str:
+    """The main-table and termination-table rows, ours beside the paper's reference rows."""
+    main_head = ("Method", "CD (L2) m", "Avg. Cov. (%)", "q_T^0.1 (%)", "AUC (Norm.)", "Success")
+    term_head = ("Method", "Exec. steps", "Success", "Horizon", "Far", "act() p95 ms")
+    main_rows, term_rows = [], []
+    for label, a in agg.items():
+        n = a["episodes"]
+        main_rows.append((label, f"{a['cd']:.5f}", f"{a['avg_cov']:.2f}", f"{a['q10']:.2f}", f"{a['auc']:.4f}",
+                          f"{a['success']} / {n}"))
+        ref = PAPER_MAIN.get(_kind_of(label))
+        if ref is not None:
+            main_rows.append((f"  paper: {ref['method']}", f"{ref['cd']:.5f}", f"{ref['avg_cov']:.2f}",
+                              f"{ref['q10']:.2f}", f"{ref['auc']:.4f}", ref["success"]))
+        term_rows.append((label, f"{a['executed_steps']:.1f}", f"{a['term_success']} / {n}",
+                          f"{a['term_horizon']} / {n}", f"{a['term_far']} / {n}", f"{a['policy_ms_p95']:.1f}"))
+    for key in ("coverage-only", "full-reward"):
+        ref = PAPER_MAIN[key]
+        main_rows.append((f"  paper: {ref['method']}", f"{ref['cd']:.5f}", f"{ref['avg_cov']:.2f}",
+                          f"{ref['q10']:.2f}", f"{ref['auc']:.4f}", ref["success"]))
+        t = PAPER_TERMINATION[key]
+        term_rows.append((f"  paper: {t['method']}", f"{t['steps']:.1f}", t["success"], t["horizon"], t["far"], "-"))
+    return _table(main_head, main_rows, markdown) + "\n\n" + _table(term_head, term_rows, markdown)
+
+
+def _table(head: tuple[str, ...], rows: list[tuple[str, ...]], markdown: bool) -> str:
+    if markdown:
+        lines = ["| " + " | ".join(head) + " |", "|" + "|".join("---" for _ in head) + "|"]
+        lines += ["| " + " | ".join(c.strip() if i == 0 else c for i, c in enumerate(r)) + " |" for r in rows]
+        return "\n".join(lines)
+    widths = [max(len(str(x[i])) for x in (head, *rows)) for i in range(len(head))]
+    fmt = lambda r: "  ".join(str(c).ljust(w) if i == 0 else str(c).rjust(w) for i, (c, w) in enumerate(zip(r, widths)))
+    return "\n".join([fmt(head), "  ".join("-" * w for w in widths)] + [fmt(r) for r in rows])
+
+
+def _plot(rows: list[dict[str, Any]], labels: list[str], horizon: int, path: Path) -> None:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7.0, 4.2), dpi=120)
+    steps = np.arange(1, horizon + 1)
+    for label in labels:
+        curves = []
+        for r in rows:
+            if r["policy"] != label or not r["c_bar"]:
+                continue
+            c = np.asarray(r["c_bar"])
+            curves.append(np.concatenate([c, np.full(horizon - len(c), c[-1])]) * 100.0)
+        if not curves:
+            continue
+        C = np.asarray(curves)
+        line, = ax.plot(steps, C.mean(axis=0), label=f"{label} (n={len(C)})")
+        ax.fill_between(steps, C.min(axis=0), C.max(axis=0), color=line.get_color(), alpha=0.15, linewidth=0)
+    ax.set_xlabel("step t (held after termination)")
+    ax.set_ylabel("average coverage c̄_t (%)")
+    ax.set_xlim(1, horizon)
+    ax.set_ylim(0, 100)
+    ax.grid(alpha=0.3)
+    ax.legend(loc="upper left", fontsize=8)
+    ax.set_title("Coverage over steps: mean, min–max band")
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+
+
+class _Progress:
+    """A plain progress line on stderr (carriage-return updates on a terminal, lines otherwise)."""
+
+    def __init__(self, total: int, stream=sys.stderr) -> None:
+        self.total, self.done, self.t0, self.stream = total, 0, time.monotonic(), stream
+        self.tty = bool(getattr(stream, "isatty", lambda: False)())
+        self._show("")
+
+    def step(self, note: str) -> None:
+        self.done += 1
+        self._show(note)
+
+    def _show(self, note: str) -> None:
+        el = time.monotonic() - self.t0
+        eta = el / self.done * (self.total - self.done) if self.done else float("nan")
+        width = 24
+        bar = "#" * round(width * self.done / max(self.total, 1))
+        text = (f"oralscan-eval [{bar:<{width}}] {self.done}/{self.total} episodes, {el:.0f} s elapsed"
+                + (f", ~{eta:.0f} s left" if self.done else "") + (f"  {note}" if note else ""))
+        self.stream.write(("\r" + text + "\x1b[K") if self.tty else text + "\n")
+        if self.tty and self.done == self.total:
+            self.stream.write("\n")
+        self.stream.flush()
+
+
+def evaluate(policies: list[str], settings: EvalSettings, out: Path, jobs: int = 1, mcap: bool = False,
+             command: str = "", progress: bool = True) -> dict[str, Any]:
+    """Run every (policy, episode) pair and write the reports; returns the report dict."""
+    out.mkdir(parents=True, exist_ok=True)
+    refs = jaw_refs(settings.jaws, settings.arch)
+    parsed = []
+    for text in policies:
+        kind, arg = parse_policy(text)
+        if kind == "random-net":
+            from oralscan.policy_models.export import export_random_policy
+            arg = str(export_random_policy(out / f"random_init_seed{arg}.onnx", seed=int(arg)))
+            kind = "onnx"
+        if kind == "onnx":
+            OnnxPolicy(arg)     # fail now, with the file's problem, not in a worker
+        parsed.append((text, kind, arg))
+    tasks = [{"label": label, "kind": kind, "arg": arg, "jaw": refs[i % len(refs)], "episode": i,
+              "settings": settings, "out": str(out), "mcap": mcap}
+             for i in range(settings.episodes) for label, kind, arg in parsed]
+    bar = _Progress(len(tasks)) if progress else None
+    rows = []
+    t0 = time.perf_counter()
+
+    def done(row: dict[str, Any]) -> None:
+        rows.append(row)
+        if bar is not None:
+            bar.step(f"{row['policy']} {row['jaw']}: c̄ {100 * row['avg_cov']:.1f} %, {row['termination']}")
+
+    if jobs <= 1:
+        for task in tasks:
+            done(run_episode(task))
+    else:
+        for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+            os.environ.setdefault(var, "1")     # inherited by the spawned workers
+        with mp.get_context("spawn").Pool(processes=jobs) as pool:
+            for row in pool.imap_unordered(run_episode, tasks, chunksize=1):
+                done(row)
+    rows.sort(key=lambda r: ([p[0] for p in parsed].index(r["policy"]), r["episode"]))
+    labels = [p[0] for p in parsed]
+    agg = aggregate(rows, labels)
+    report = {
+        "command": command, "settings": asdict(settings),
+        "rollout_config": to_dict(settings.rollout_config(0)),
+        "policies": {label: {"kind": kind, "arg": arg} for label, kind, arg in parsed},
+        "jaws": [r.jaw_id for r in refs[:settings.episodes]], "jobs": jobs,
+        "wall_time_s": time.perf_counter() - t0, "aggregate": agg, "episodes": rows,
+        "paper": {"main": PAPER_MAIN, "termination": PAPER_TERMINATION},
+    }
+    (out / "report.json").write_text(json.dumps(report, indent=1, allow_nan=True), encoding="utf-8")
+    _plot(rows, labels, settings.horizon, out / "eval_coverage.png")
+    (out / "report.md").write_text(_markdown(report, agg), encoding="utf-8")
+    return report
+
+
+def _markdown(report: dict[str, Any], agg: dict[str, dict[str, Any]]) -> str:
+    s = report["settings"]
+    lines = ["# oralscan-eval report", "", f"Command: `{report['command']}`", "",
+             f"Jaws `{s['jaws']}` ({s['arch']}), {s['episodes']} episodes per policy, horizon T = {s['horizon']}, "
+             f"τ_cov = {s['tau_cov'] * 1e3:.3f} mm, seed {s['seed']}, arm "
+             f"{'MuJoCo' if s['mujoco'] else 'kinematic'}, reference spacing {s['reference_spacing'] * 1e3:.2f} mm, "
+             f"wall time {report['wall_time_s']:.0f} s on {report['jobs']} process(es).", "",
+             "CD in metres (L2, sum of both directed means); coverages in %; act() p95 is the worst "
+             "episode's 95th-percentile policy time.", "", format_tables(agg, markdown=True), "",
+             "![coverage over steps](eval_coverage.png)", "", "## Episodes", "",
+             "| policy | jaw | CD (m) | Avg. Cov. (%) | q_T^0.1 (%) | AUC | success | steps | termination |",
+             "|---|---|---|---|---|---|---|---|---|"]
+    for r in report["episodes"]:
+        lines.append(f"| {r['policy']} | {r['jaw']} | {r['cd']:.5f} | {100 * r['avg_cov']:.2f} | {100 * r['q10']:.2f} "
+                     f"| {r['auc']:.4f} | {r['success']} | {r['executed_steps']} | {r['termination']} |")
+    return "\n".join(lines) + "\n"
+
+
+# ------------------------------------------------------------------------------------ command
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="oralscan-eval", description=__doc__.split("\n")[0])
+    p.add_argument("--policy", action="append", required=True,
+                   help="onnx:FILE | random-net[:SEED] | dense-sweep | nbv-volumetric | nbv-frontier | hold (repeatable)")
+    p.add_argument("--jaws", default="held-out", help="held-out | train | folder of Teeth3DS files (default held-out)")
+    p.add_argument("--arch", default="lower", choices=("lower", "upper"), help="arch to scan (default lower)")
+    p.add_argument("--episodes", type=int, default=10, help="episodes per policy (default 10)")
+    p.add_argument("--horizon", type=int, default=SessionConfig().horizon,
+                   help=f"fixed evaluation horizon T in decisions (default {SessionConfig().horizon})")
+    p.add_argument("--tau-cov", type=float, default=CoverageConfig().tau_cov,
+                   help=f"coverage threshold τ_cov in m (default {CoverageConfig().tau_cov})")
+    p.add_argument("--seed", type=int, default=0, help="scanner-noise seed of episode 0 (episode i: seed + i)")
+    p.add_argument("--jobs", type=int, default=1, help="parallel episode processes (default 1)")
+    p.add_argument("--out", type=Path, default=Path("eval_out"), help="report folder (default eval_out)")
+    p.add_argument("--mcap", action="store_true", help="write one MCAP recording per episode")
+    p.add_argument("--mujoco", action="store_true", help="drive the MuJoCo world instead of the kinematic arm")
+    p.add_argument("--reference-spacing", type=float, default=RolloutConfig().reference_spacing,
+                   help="reference-surface sample spacing in m")
+    p.add_argument("--quiet", action="store_true", help="no progress line")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    """The ``oralscan-eval`` command."""
+    args = _parser().parse_args(argv)
+    argv_text = " ".join(sys.argv[1:] if argv is None else argv)
+    try:
+        if args.episodes < 1 or args.horizon < 1 or args.jobs < 1:
+            raise ValueError("--episodes, --horizon and --jobs must be >= 1")
+        if not 0.0 < args.tau_cov <= 0.005:
+            raise ValueError(f"--tau-cov = {args.tau_cov} m is out of range (0, 0.005]")
+        settings = EvalSettings(horizon=args.horizon, tau_cov=args.tau_cov, jaws=args.jaws, arch=args.arch,
+                                episodes=args.episodes, seed=args.seed, mujoco=args.mujoco,
+                                reference_spacing=args.reference_spacing)
+        for text in args.policy:
+            parse_policy(text)
+        jaw_refs(args.jaws, args.arch)
+        report = evaluate(args.policy, settings, args.out, jobs=args.jobs, mcap=args.mcap,
+                          command=f"oralscan-eval {argv_text}", progress=not args.quiet)
+    except (ValueError, PolicyError, ConfigError) as exc:
+        print(f"oralscan-eval: {exc}", file=sys.stderr)
+        return 2
+    print(format_tables(report["aggregate"]))
+    print(f"\nreports: {args.out / 'report.json'}, {args.out / 'report.md'}, {args.out / 'eval_coverage.png'}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

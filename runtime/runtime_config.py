@@ -1,0 +1,184 @@
+"""The runtime's whole configuration: one TOML file → one frozen :class:`RuntimeConfig`.
+
+Sections (each validated at load; an error names the dotted key and the allowed range):
+
+``[bus]`` Zenoh endpoints and namespace · ``[control]`` the 100 Hz loop, IK, start and retract
+poses · ``[perception]`` the 20 Hz worker · ``[policy]`` which policy file, onnxruntime threads ·
+``[recording]`` where runs go, MCAP chunking, cloud period · ``[robot]`` base placement and the
+hand-eye calibration file · ``[workspace]`` ``[session]`` ``[gate]`` ``[history]`` the
+perception-policy core · ``[safety]`` every supervisor limit · ``[trajectory]`` ruckig shaping.
+
+The shipped defaults are ``runtime/configs/twin.toml`` (the twin) and ``runtime/configs/fr3.toml``
+(the real arm); both are complete, commented files.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from importlib import resources
+from pathlib import Path
+
+import numpy as np
+
+from oralscan.drivers.config import ConfigError, load_toml, param
+from oralscan.runtime.pose_history import JointHistoryConfig
+from oralscan.runtime.policy import OnnxPolicyConfig
+from oralscan.runtime.recorder import RecorderConfig
+from oralscan.runtime.safety import SafetyConfig, check_consistency
+from oralscan.runtime.session import GateConfig, SessionConfig
+from oralscan.runtime.trajectory import TrajectoryConfig
+from oralscan.runtime.workspace import WorkspaceConfig
+
+__all__ = ["BusConfig", "ControlConfig", "PerceptionConfig", "PolicyConfig", "RecordingConfig",
+           "RobotConfig", "RuntimeConfig", "CONFIG_DIR", "load_runtime_config", "default_policy_path",
+           "pose_matrix_from_config"]
+
+CONFIG_DIR = Path(__file__).with_name("configs")
+"""Folder of the shipped configuration files."""
+
+_READY_Q = (0.0, -0.785398, 0.0, -2.356194, 0.0, 1.570796, 0.785398)
+
+
+@dataclass(frozen=True)
+class BusConfig:
+    """Zenoh session of the runtime (section ``bus``)."""
+
+    namespace: str = param("oralscan", doc="key-expression prefix shared by every node")
+    mode: str = param("peer", choices=("peer", "client", "router"), doc="Zenoh session mode")
+    listen: tuple[str, ...] = param(("tcp/127.0.0.1:7447",), doc="endpoints this runtime listens on")
+    connect: tuple[str, ...] = param((), doc="endpoints to connect to (drivers, routers)")
+
+
+@dataclass(frozen=True)
+class ControlConfig:
+    """The 100 Hz control loop (section ``control``)."""
+
+    rate_hz: float = param(100.0, lo=10.0, hi=1000.0, unit="Hz", doc="control tick rate")
+    ik_damping: float = param(0.01, lo=0.0, hi=1.0, doc="DLS damping lambda (the paper's 0.01)")
+    ik_max_step: float = param(0.05, lo=0.001, hi=0.5, unit="rad",
+                               doc="largest joint change one IK step may ask for (per tick)")
+    start_offset: tuple[float, float, float] = param(
+        (0.0, 0.018, 0.006), lo=-0.05, hi=0.05, unit="m",
+        doc="scan start TCP position relative to the dental centre, world axes (default: above "
+            "the incisal edges, scanner looking down)")
+    approach_height: float = param(0.04, lo=0.0, hi=0.2, unit="m",
+                                   doc="the approach first goes this far above the start pose, in joint space, "
+                                       "then descends in a straight line")
+    retract_height: float = param(0.04, lo=0.0, hi=0.2, unit="m",
+                                  doc="after a scan (or a fault reset) the TCP lifts straight up this far")
+    seed_q: tuple[float, float, float, float, float, float, float] = param(
+        _READY_Q, lo=-5.0, hi=5.0, unit="rad", doc="IK seed for the start pose (FR3 'ready' pose)")
+    reach_pos_tol: float = param(0.0005, lo=1e-5, hi=0.01, unit="m",
+                                 doc="approach / retract waypoint reached within this TCP error")
+    reach_rot_tol: float = param(0.01, lo=1e-4, hi=0.2, unit="rad",
+                                 doc="approach / retract waypoint reached within this TCP rotation error")
+    waypoint_timeout_s: float = param(20.0, lo=0.5, hi=600.0, unit="s",
+                                      doc="an approach or retract waypoint not reached in this time faults")
+
+
+@dataclass(frozen=True)
+class PerceptionConfig:
+    """The perception-policy worker (section ``perception``)."""
+
+    poll_s: float = param(0.002, lo=0.0002, hi=0.05, unit="s",
+                          doc="how often the worker looks for a new depth frame")
+    gil_switch_interval_s: float = param(
+        0.0005, lo=0.0001, hi=0.01, unit="s",
+        doc="sys.setswitchinterval: shorter lets the control loop preempt the worker sooner")
+    step_timeout_s: float = param(1.0, lo=0.05, hi=30.0, unit="s",
+                                  doc="a perception-policy step running longer than this is a fault")
+
+
+@dataclass(frozen=True)
+class PolicyConfig:
+    """Which policy runs (section ``policy``)."""
+
+    path: str = param("", doc="ONNX policy file; empty = the shipped default policy")
+    onnx: OnnxPolicyConfig = param(default_factory=OnnxPolicyConfig, doc="onnxruntime threads")
+
+
+@dataclass(frozen=True)
+class RecordingConfig:
+    """Run folders and the MCAP recording (section ``recording``)."""
+
+    dir: str = param("runs", doc="run folders are created here as <dir>/<UTC time>/")
+    mcap: RecorderConfig = param(default_factory=RecorderConfig, doc="MCAP chunking and flushing")
+    cloud_every_steps: int = param(10, lo=1, hi=10_000,
+                                   doc="publish and record the accumulated cloud every N decisions")
+    status_rate_hz: float = param(10.0, lo=0.5, hi=100.0, unit="Hz", doc="status message rate")
+    tf_every_ticks: int = param(5, lo=1, hi=1000, doc="record TF every N control ticks")
+
+
+@dataclass(frozen=True)
+class RobotConfig:
+    """Where the robot is and how the scanner sits on it (section ``robot``)."""
+
+    base_position: tuple[float, float, float] = param(
+        (0.0, 0.0, 0.0), lo=-10.0, hi=10.0, unit="m", doc="robot base origin in world")
+    base_quaternion: tuple[float, float, float, float] = param(
+        (1.0, 0.0, 0.0, 0.0), lo=-1.0, hi=1.0, doc="robot base orientation in world, (w, x, y, z)")
+    calibration: str = param(
+        "", doc="hand-eye calibration TOML (oralscan-calibrate); empty = the nominal scanner mount")
+    fr3_driver_node: str = param("fr3_driver", doc="liveliness node name of the arm driver")
+    scanner_driver_node: str = param("scanner_driver", doc="liveliness node name of the scanner driver")
+
+
+@dataclass(frozen=True)
+class RuntimeConfig:
+    """Everything the runtime needs; see the module docstring for the sections."""
+
+    bus: BusConfig = param(default_factory=BusConfig, doc="Zenoh session")
+    control: ControlConfig = param(default_factory=ControlConfig, doc="100 Hz control loop")
+    perception: PerceptionConfig = param(default_factory=PerceptionConfig, doc="20 Hz worker")
+    policy: PolicyConfig = param(default_factory=PolicyConfig, doc="policy file")
+    recording: RecordingConfig = param(default_factory=RecordingConfig, doc="recording")
+    robot: RobotConfig = param(default_factory=RobotConfig, doc="robot placement, hand-eye")
+    workspace: WorkspaceConfig = param(default_factory=WorkspaceConfig, doc="dental workspace")
+    session: SessionConfig = param(default_factory=SessionConfig, doc="scan session")
+    gate: GateConfig = param(default_factory=GateConfig, doc="decision step rule")
+    history: JointHistoryConfig = param(default_factory=JointHistoryConfig, doc="joint-state history")
+    safety: SafetyConfig = param(default_factory=SafetyConfig, doc="safety supervisor")
+    trajectory: TrajectoryConfig = param(default_factory=TrajectoryConfig, doc="joint trajectory shaping")
+
+    def __post_init__(self) -> None:
+        if abs(self.trajectory.dt * self.control.rate_hz - 1.0) > 1e-9:
+            raise ValueError(f"trajectory.dt = {self.trajectory.dt} s must equal 1 / control.rate_hz "
+                             f"= {1.0 / self.control.rate_hz} s")
+        q = np.asarray(self.robot.base_quaternion)
+        if abs(np.linalg.norm(q) - 1.0) > 1e-6:
+            raise ValueError(f"robot.base_quaternion = {list(self.robot.base_quaternion)} is not a unit quaternion")
+
+
+def pose_matrix_from_config(position, quaternion_wxyz) -> np.ndarray:
+    """(4, 4) pose from a position (3,) m and a unit quaternion (w, x, y, z)."""
+    w, x, y, z = (float(v) for v in quaternion_wxyz)
+    T = np.eye(4)
+    T[:3, :3] = [[1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+                 [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+                 [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]]
+    T[:3, 3] = position
+    return T
+
+
+def load_runtime_config(path: str | Path | None = None) -> RuntimeConfig:
+    """Load and cross-check a runtime config (default: the shipped twin config).
+
+    Raises:
+        ConfigError: missing or malformed file, bad value (named), or sections that disagree
+            (e.g. the safety box is not the workspace box).
+    """
+    cfg = load_toml(RuntimeConfig, CONFIG_DIR / "twin.toml" if path is None else path)
+    try:
+        check_consistency(cfg.safety, cfg.workspace, cfg.trajectory.limits)
+    except ConfigError as exc:
+        raise ConfigError(f"{path or 'twin.toml'}: {exc}") from None
+    return cfg
+
+
+def default_policy_path() -> Path:
+    """The shipped policy file (package data of ``oralscan.policy_models``, found by path only).
+
+    Until a trained policy ships this is ``untrained.onnx``: the paper's network with random
+    weights (its metadata says so), which exercises the whole path but does not scan well.
+    """
+    return Path(str(resources.files("oralscan.policy_models").joinpath("weights", "untrained.onnx")))

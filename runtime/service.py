@@ -1,0 +1,776 @@
+"""The runtime service: a 100 Hz control loop and a 20 Hz perception-policy worker over Zenoh.
+
+Threads and who owns what:
+
+* **Event loop (asyncio)** — the 100 Hz control tick, released by a timer thread
+  (:class:`~oralscan.runtime.ticker.Ticker`), runs here: newest measured joint state → Cartesian
+  setpoint moved toward the current TCP target at no more than the TCP speed cap → one DLS IK step
+  from the measured state (Pinocchio) → ruckig follower (FR3 limits × dynamics factor) → safety
+  supervisor → ``joint_command``. The scan state machine (idle → approach → scanning → done →
+  retract → idle, or fault) advances only here.
+* **Perception worker (thread)** — waits for a new depth frame, asks the decision gate, runs
+  :meth:`ScanSession.step` (memory, observation, policy), validates the action and target with the
+  supervisor's pure checks and hands the accepted target to the control loop through a latest-value
+  slot. numpy and onnxruntime release the GIL; the control tick is never waiting on it.
+* **Recorder thread** — drains one bounded ring of everything to record (every bus message as
+  received, and every message the runtime published) into the MCAP file, so no tick ever waits
+  on the disk.
+* **Zenoh callbacks** — only hand raw samples to latest-value slots and rings.
+
+Clock: every stamp on the bus and in the recording is ``time.time_ns()`` (one host clock; the
+drivers stamp in it too). Ticks are scheduled on the monotonic clock.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import sys
+import threading
+import time
+from collections import deque
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import zenoh
+
+from oralscan.drivers import bus, protocol
+from oralscan.drivers.protocol import Keys, ProtocolError
+from oralscan.drivers.transforms import so3_exp, so3_log
+from oralscan.runtime.kinematics import Kinematics
+from oralscan.runtime.observation import DepthError, DepthFrame
+from oralscan.runtime.policy import Policy, PolicyError
+from oralscan.runtime.pose_history import JointStateHistory, StampError
+from oralscan.runtime.recorder import Recorder
+from oralscan.runtime.runtime_config import RuntimeConfig, pose_matrix_from_config
+from oralscan.runtime.safety import (ProposedCommand, Reaction, ResetRefused, Rule, SafetyEvent,
+                                     Supervisor, TickInputs, WorkspaceFrame)
+from oralscan.runtime.session import DecisionGate, ScanSession
+from oralscan.runtime.state_machine import IllegalTransition, ScanState
+from oralscan.runtime.ticker import Ticker, percentile_summary
+from oralscan.runtime.trajectory import TrajectoryGenerator
+from oralscan.runtime.workspace import WorkspaceConfig
+
+__all__ = ["RuntimeService", "RunSummary"]
+
+_STATE_CODES = {ScanState.IDLE: 0, ScanState.APPROACH: 1, ScanState.SCANNING: 2, ScanState.DONE: 3,
+                ScanState.FAULT: 4, ScanState.RETRACT: 5}
+_TERMINATION_CODES = {None: 0, "success": 1, "horizon": 2, "far": 3, "stopped": 4, "fault": 5}
+_REACTION_CODES = {Reaction.PASS: 0, Reaction.HOLD: 1, Reaction.BRAKE: 2, Reaction.FAULT: 3}
+# SafetyEvent.msg RULE_* numbers for the supervisor's rules (the rule's own name travels too).
+_RULE_CODES = {
+    Rule.COMMAND_POSITION: 1, Rule.COMMAND_VELOCITY: 2, Rule.COMMAND_ACCELERATION: 2,
+    Rule.COMMAND_JERK: 2, Rule.COMMAND_DISCONTINUITY: 2, Rule.TCP_SPEED: 3,
+    Rule.TCP_ANGULAR_SPEED: 3, Rule.TARGET_WORKSPACE_BOX: 4, Rule.TCP_WORKSPACE: 4,
+    Rule.TARGET_D_OUT: 5, Rule.JOINT_STATE_STALE: 6, Rule.JOINT_STATE_LOST: 6,
+    Rule.JOINT_STATE_INVALID: 6, Rule.DEPTH_STALE: 7, Rule.LIVELINESS_LOST: 8,
+    Rule.ACTION_NONFINITE: 9, Rule.ACTION_RANGE: 9, Rule.TARGET_INVALID: 9, Rule.CONTACT: 10,
+    Rule.ESTOP: 11, Rule.EXTERNAL_FAULT: 12,
+}
+
+
+@dataclass
+class RunSummary:
+    """What one scan did, for the one-screen summary and ``runtime_summary.json``."""
+
+    termination: str | None = None
+    steps: int = 0
+    faults: list[str] = field(default_factory=list)
+    control: dict[str, Any] = field(default_factory=dict)
+    perception: dict[str, Any] = field(default_factory=dict)
+    latency: dict[str, Any] = field(default_factory=dict)
+    counters: dict[str, Any] = field(default_factory=dict)
+    recording: str = ""
+
+    def as_dict(self) -> dict[str, Any]:
+        return dict(termination=self.termination, steps=self.steps, faults=self.faults,
+                    control=self.control, perception=self.perception, latency=self.latency,
+                    counters=self.counters, recording=self.recording)
+
+
+@dataclass
+class _Waypoint:
+    """An approach/retract goal: a joint target ("joint") or a TCP pose in base ("cart")."""
+
+    kind: str
+    q: np.ndarray | None = None
+    T_base_tcp: np.ndarray | None = None
+
+
+class RuntimeService:
+    """The runtime on one Zenoh session. See the module docstring.
+
+    Args:
+        cfg: the runtime configuration.
+        session: an open Zenoh session (closed by the caller).
+        policy: the policy the scan session runs.
+        kinematics: FK/IK with the hand-eye transform in use (calibrated or nominal).
+        run_dir: folder for this run's recording; None records nothing.
+    """
+
+    def __init__(self, cfg: RuntimeConfig, session: zenoh.Session, policy: Policy,
+                 kinematics: Kinematics, run_dir: Path | None = None) -> None:
+        self.cfg = cfg
+        self.keys = Keys(cfg.bus.namespace)
+        self._z = session
+        self.kin = kinematics
+        self.T_world_base = pose_matrix_from_config(cfg.robot.base_position, cfg.robot.base_quaternion)
+        self.T_base_world = np.linalg.inv(self.T_world_base)
+        self.dt = 1.0 / cfg.control.rate_hz
+        self.trajectory = TrajectoryGenerator(cfg.trajectory)
+        self.supervisor = Supervisor(cfg.safety, self.dt,
+                                     follower_acceleration=self.trajectory.follower.ddq_max)
+        self.session = ScanSession(policy, kinematics, cfg.session, self.T_world_base)
+        self.gate = DecisionGate(cfg.gate)
+        self.history = JointStateHistory(cfg.history)
+        self.workspace: WorkspaceConfig = cfg.workspace
+        self.run_dir = run_dir
+        self.summary = RunSummary()
+        self.finished = asyncio.Event()
+        self._loop: asyncio.AbstractEventLoop | None = None
+
+        # hand-over from Zenoh threads
+        self._joint_latest: bus.LatestSlot[bus.Received] = bus.LatestSlot()
+        self._joint_ring: bus.RingBuffer[bus.Received] = bus.RingBuffer(512)
+        self._depth_latest: bus.LatestSlot[bus.Received] = bus.LatestSlot()
+        self._info_latest: bus.LatestSlot[bus.Received] = bus.LatestSlot()
+        self._estop_latest: bus.LatestSlot[bus.Received] = bus.LatestSlot()
+        self._contact_latest: bus.LatestSlot[bus.Received] = bus.LatestSlot()
+        self._record_ring: bus.RingBuffer[tuple] = bus.RingBuffer(16384)
+        # worker → control loop
+        self._target_slot: bus.LatestSlot[np.ndarray] = bus.LatestSlot()
+
+        # control-loop state
+        self._seen = {"joint": 0, "estop": 0, "contact": 0}
+        self._q_meas: np.ndarray | None = None
+        self._dq_meas: np.ndarray | None = None
+        self._joint_recv_ns: int | None = None
+        self._estop = False
+        self._contact = False
+        self._T_sp: np.ndarray | None = None          # Cartesian setpoint, base
+        self._T_goal: np.ndarray | None = None        # where the setpoint is heading, base
+        self._waypoints: deque[_Waypoint] = deque()
+        self._waypoint_since: int = 0
+        self._ticks = 0
+        self._status_every = max(1, int(round(cfg.control.rate_hz / cfg.recording.status_rate_hz)))
+        self._commands_sent = 0
+        self._rejected = 0
+        self._pending_latency: dict[int, int] = {}    # target seq -> depth frame receive time (ns)
+        self._latency_s: list[float] = []
+        self._target_seq = 0
+        self._last_depth_recv: int | None = None
+        self._termination: str | None = None
+        self._scan_requested = False
+        self._status_snapshot: dict[str, Any] = {"state": ScanState.IDLE}
+        self._stopping = False
+        self._seeded = False                          # follower reset from a supervisor command
+
+        # worker state
+        self._worker_stop = threading.Event()
+        self._worker_busy_since: int | None = None
+        self._perception_s: list[float] = []
+        self._depth_seen = 0
+        self._worker_enabled = threading.Event()
+
+        self._recorder: Recorder | None = None
+        self._record_stop = threading.Event()
+        self._alive_token = None
+        self._watcher: bus.LivelinessWatcher | None = None
+        self._pubs: dict[str, bus.Publisher] = {}
+        self._subs: list[Any] = []
+        self._queryables: list[Any] = []
+        self.ticker: Ticker | None = None
+        self._threads: list[threading.Thread] = []
+
+    # ------------------------------------------------------------------ bus setup / teardown
+    def _sink(self, *targets):
+        ring = self._record_ring
+
+        def put(r: bus.Received) -> None:
+            for t in targets:
+                t.put(r)
+            ring.put(("raw", r.key, r.typename, r.payload, r.recv_ns))
+        return put
+
+    def _open_bus(self) -> None:
+        k, z = self.keys, self._z
+        self._subs = [
+            bus.subscribe(z, k.joint_states, protocol.JOINT_STATE, self._sink(self._joint_latest, self._joint_ring)),
+            bus.subscribe(z, k.depth, protocol.IMAGE, self._sink(self._depth_latest)),
+            bus.subscribe(z, k.camera_info, protocol.CAMERA_INFO, self._sink(self._info_latest)),
+            bus.subscribe(z, k.estop, protocol.ESTOP, self._sink(self._estop_latest)),
+            bus.subscribe(z, k.contact, protocol.CONTACT_EVENT, self._sink(self._contact_latest)),
+            bus.subscribe(z, k.arm_status, protocol.ARM_STATUS, self._sink()),
+        ]
+        for name, key, typename in (
+                ("command", k.joint_command, protocol.JOINT_STATE), ("status", k.status, protocol.RUNTIME_STATUS),
+                ("target", k.tcp_target, protocol.POSE_STAMPED), ("step", k.policy_step, protocol.POLICY_STEP),
+                ("safety", k.safety_event, protocol.SAFETY_EVENT), ("cloud", k.cloud, protocol.POINT_CLOUD2),
+                ("tf", k.tf, protocol.TF_MESSAGE)):
+            self._pubs[name] = bus.Publisher(z, key, typename, priority=zenoh.Priority.REAL_TIME
+                                             if name == "command" else zenoh.Priority.DATA)
+        self._watcher = bus.LivelinessWatcher(z, k)
+        self._alive_token = bus.declare_alive(z, k, "runtime")
+        for key, handler in ((k.scan_start, self._q_start), (k.scan_stop, self._q_stop),
+                             (k.status_query, self._q_status), (k.reset, self._q_reset)):
+            self._queryables.append(z.declare_queryable(key, handler))
+
+    def _close_bus(self) -> None:
+        for q in self._queryables:
+            q.undeclare()
+        for s in self._subs:
+            s.undeclare()
+        for p in self._pubs.values():
+            p.close()
+        if self._watcher is not None:
+            self._watcher.close()
+        if self._alive_token is not None:
+            self._alive_token.undeclare()
+        self._queryables, self._subs, self._pubs = [], [], {}
+
+    def _publish(self, name: str, msg: Any, now_ns: int) -> None:
+        """Publish and queue the exact bytes for the recording."""
+        pub = self._pubs.get(name)
+        if pub is None:
+            return
+        payload = pub.put(msg)
+        self._record_ring.put(("raw", pub.key, pub.typename, payload, now_ns))
+
+    # ------------------------------------------------------------------ control queries
+    def _request_params(self, query: zenoh.Query) -> dict[str, Any]:
+        payload = query.payload
+        if payload is None:
+            return {}
+        msg = protocol.decode(protocol.STRING, payload.to_bytes())
+        text = msg.data.strip()
+        if not text:
+            return {}
+        params = json.loads(text)
+        if not isinstance(params, dict):
+            raise ValueError("scan parameters must be a JSON object")
+        return params
+
+    def _reply_status(self, query: zenoh.Query, key: str) -> None:
+        bus.reply(query, key, protocol.RUNTIME_STATUS, self._status_msg(time.time_ns()))
+
+    def _q_start(self, query: zenoh.Query) -> None:
+        try:
+            params = self._request_params(query)
+        except (ProtocolError, ValueError) as exc:
+            query.reply_err(f"scan/start: bad request: {exc}".encode())
+            return
+        self._loop.call_soon_threadsafe(self._start_from_query, params)
+        self._reply_status(query, self.keys.scan_start)
+
+    def _q_stop(self, query: zenoh.Query) -> None:
+        self._loop.call_soon_threadsafe(self.stop_scan)
+        self._reply_status(query, self.keys.scan_stop)
+
+    def _q_status(self, query: zenoh.Query) -> None:
+        self._reply_status(query, self.keys.status_query)
+
+    def _q_reset(self, query: zenoh.Query) -> None:
+        self._loop.call_soon_threadsafe(self.reset)
+        self._reply_status(query, self.keys.reset)
+
+    def _start_from_query(self, params: dict[str, Any]) -> None:
+        try:
+            self.start_scan(params)
+        except (ValueError, IllegalTransition) as exc:
+            self._event(SafetyEvent(Rule.EXTERNAL_FAULT, Reaction.PASS, f"scan/start refused: {exc}",
+                                    time.time_ns(), active=False))
+
+    # ------------------------------------------------------------------ scan control (loop thread)
+    def start_scan(self, params: dict[str, Any] | None = None) -> None:
+        """Begin a scan: idle → approach. ``params`` may override ``workspace`` keys.
+
+        Raises:
+            IllegalTransition: not idle. ValueError: bad workspace parameters.
+        """
+        params = dict(params or {})
+        if "workspace" in params:
+            from oralscan.drivers.config import from_dict, to_dict
+            merged = {**to_dict(self.cfg.workspace), **params.pop("workspace")}
+            self.workspace = from_dict(WorkspaceConfig, merged, prefix="workspace")
+        if params:
+            raise ValueError(f"unknown scan parameter(s) {sorted(params)}; allowed: workspace")
+        self.supervisor.scan.start()
+        self.supervisor.set_workspace(WorkspaceFrame(
+            p_base_centre=(self.T_base_world @ np.r_[self.workspace.centre_array, 1.0])[:3],
+            R_base_world=self.T_base_world[:3, :3]))
+        self.session.reset(self.workspace)
+        self.gate.reset()
+        self._termination = None
+        self._scan_requested = True
+        T_start = self._start_pose()
+        T_pre = T_start.copy()
+        T_pre[:3, 3] += self.T_base_world[:3, :3] @ np.array([0.0, 0.0, self.cfg.control.approach_height])
+        q_pre = self._solve_ik(T_pre, "approach pose")
+        self._waypoints = deque([_Waypoint("joint", q=q_pre), _Waypoint("cart", T_base_tcp=T_start)])
+        self._waypoint_since = time.time_ns()
+
+    def stop_scan(self) -> None:
+        """Stop scanning (operator): the scan ends as 'stopped' and the arm retracts."""
+        if self.supervisor.scan.state in (ScanState.SCANNING, ScanState.APPROACH):
+            self._finish("stopped")
+
+    def reset(self) -> None:
+        """Clear a latched fault (operator acknowledgement); refused while the cause persists."""
+        try:
+            event = self.supervisor.reset(time.time_ns())
+        except ResetRefused as exc:
+            self._event(SafetyEvent(Rule.RESET, Reaction.PASS, f"reset refused: {exc}", time.time_ns(),
+                                    active=False))
+            return
+        self._event(event)
+        self._estop = False
+        self._contact = False
+        if self.supervisor.scan.state is ScanState.RETRACT:
+            self._plan_retract()
+
+    def _start_pose(self) -> np.ndarray:
+        """T_base_tcp at the scan start: above ``start_offset``, scanner looking down world −z."""
+        T_world = np.eye(4)
+        T_world[:3, :3] = np.diag([1.0, -1.0, -1.0])  # scanner x = world x, z = −world z
+        T_world[:3, 3] = self.workspace.centre_array + np.asarray(self.cfg.control.start_offset)
+        return self.T_base_world @ T_world
+
+    def _solve_ik(self, T_base: np.ndarray, what: str) -> np.ndarray:
+        res = self.kin.solve_ik(np.asarray(self.cfg.control.seed_q), T_base, max_iters=500)
+        if not res.ok:
+            raise ValueError(f"{what} {np.round(T_base[:3, 3], 4).tolist()} m (base) is not reachable: "
+                             f"IK error {res.err[0] * 1e3:.2f} mm / {res.err[1]:.4f} rad")
+        return res.q
+
+    def _finish(self, termination: str) -> None:
+        self._termination = termination
+        self._worker_enabled.clear()
+        self.supervisor.scan.finished(termination)
+        self.summary.termination = termination
+        self.summary.steps = self.session.steps
+        self._publish_cloud(time.time_ns())
+        self.supervisor.scan.retract()
+        self._plan_retract()
+
+    def _plan_retract(self) -> None:
+        q = self._q_meas if self._q_meas is not None else np.asarray(self.cfg.control.seed_q)
+        T_up = self.kin.fk(q, "tcp")
+        T_up[:3, 3] += self.T_base_world[:3, :3] @ np.array([0.0, 0.0, self.cfg.control.retract_height])
+        self._waypoints = deque([_Waypoint("cart", T_base_tcp=T_up)])
+        self._T_sp = None
+        self._waypoint_since = time.time_ns()
+
+    # ------------------------------------------------------------------ control tick (loop thread)
+    def _drain_inputs(self) -> None:
+        got = self._joint_latest.get_newer(self._seen["joint"])
+        if got is not None:
+            self._seen["joint"], rec = got
+            try:
+                _, q, dq = protocol.joint_state_arrays(rec.decode())
+                self._q_meas, self._dq_meas, self._joint_recv_ns = q, dq, rec.recv_ns
+            except ProtocolError:
+                self._rejected += 1
+        got = self._estop_latest.get_newer(self._seen["estop"])
+        if got is not None:
+            self._seen["estop"], rec = got
+            try:
+                self._estop = bool(rec.decode().engaged) or self._estop
+            except ProtocolError:
+                self._rejected += 1
+        got = self._contact_latest.get_newer(self._seen["contact"])
+        if got is not None:
+            self._seen["contact"], rec = got
+            try:
+                rec.decode()
+                self._contact = True
+            except ProtocolError:
+                self._rejected += 1
+
+    def _setpoint_toward(self, T_goal: np.ndarray) -> np.ndarray:
+        """Move the Cartesian setpoint toward ``T_goal`` (base) by at most the TCP caps × dt."""
+        if self._T_sp is None:
+            self._T_sp = self.kin.fk(self._q_meas, "tcp")
+        tcp = self.cfg.safety.tcp
+        dp = T_goal[:3, 3] - self._T_sp[:3, 3]
+        n = float(np.linalg.norm(dp))
+        step = 0.9 * tcp.speed_max * self.dt
+        T = self._T_sp.copy()
+        T[:3, 3] += dp if n <= step else dp * (step / n)
+        w = so3_log(self._T_sp[:3, :3].T @ T_goal[:3, :3])
+        th = float(np.linalg.norm(w))
+        rstep = 0.9 * tcp.angular_speed_max * self.dt
+        T[:3, :3] = self._T_sp[:3, :3] @ so3_exp(w if th <= rstep else w * (rstep / th))
+        self._T_sp = T
+        return T
+
+    def _reached(self, wp: _Waypoint) -> bool:
+        at_rest = self.trajectory.follower.at_rest(1e-4)
+        if wp.kind == "joint":
+            return at_rest and float(np.max(np.abs(self._q_meas - wp.q))) < 2e-3
+        T = self.kin.fk(self._q_meas, "tcp")
+        dp = float(np.linalg.norm(T[:3, 3] - wp.T_base_tcp[:3, 3]))
+        dr = float(np.linalg.norm(so3_log(T[:3, :3].T @ wp.T_base_tcp[:3, :3])))
+        return dp < self.cfg.control.reach_pos_tol and dr < self.cfg.control.reach_rot_tol
+
+    def _joint_target(self, now_ns: int) -> np.ndarray | None:
+        """The follower's joint target this tick, from the scan state (None: stand still)."""
+        state = self.supervisor.scan.state
+        if state in (ScanState.APPROACH, ScanState.RETRACT):
+            if not self._waypoints:
+                return None
+            wp = self._waypoints[0]
+            if self._reached(wp):
+                self._waypoints.popleft()
+                self._waypoint_since = now_ns
+                self._T_sp = None
+                if not self._waypoints:
+                    if state is ScanState.APPROACH:
+                        self.supervisor.scan.approached()
+                        self._T_goal = self.kin.fk(self._q_meas, "tcp")
+                        self._worker_enabled.set()
+                    else:
+                        self.supervisor.scan.retracted()
+                        self.finished.set()
+                    return None
+                wp = self._waypoints[0]
+            if (now_ns - self._waypoint_since) * 1e-9 > self.cfg.control.waypoint_timeout_s:
+                self._event(self.supervisor.fault(
+                    "waypoint_timeout", f"{state.value} waypoint not reached in "
+                    f"{self.cfg.control.waypoint_timeout_s} s", now_ns))
+                return None
+            if wp.kind == "joint":
+                return wp.q
+            return self.kin.ik_step(self._q_meas, self._setpoint_toward(wp.T_base_tcp),
+                                    damping=self.cfg.control.ik_damping, max_step=self.cfg.control.ik_max_step)
+        if state is ScanState.SCANNING:
+            got = self._target_slot.get()
+            if got[1] is not None:
+                self._T_goal = got[1]
+                seq = got[0]
+                if seq in self._pending_latency:
+                    self._latency_s.append((now_ns - self._pending_latency.pop(seq)) * 1e-9)
+            if self._T_goal is None:
+                return None
+            return self.kin.ik_step(self._q_meas, self._setpoint_toward(self._T_goal),
+                                    damping=self.cfg.control.ik_damping, max_step=self.cfg.control.ik_max_step)
+        return None
+
+    def _tick(self, deadline_ns: int) -> None:
+        now = time.time_ns()
+        self._ticks += 1
+        self._drain_inputs()
+        proposed = None
+        follower = self.trajectory.follower
+        if self.supervisor.last_command is None:
+            self._seeded = False
+        if self._seeded and self._q_meas is not None \
+                and self.supervisor.status().reaction < Reaction.BRAKE:
+            try:
+                q_target = self._joint_target(now)
+                state = follower.state
+                sample = self.trajectory.step(state.q if q_target is None else q_target)
+                J = self.kin.jacobian(sample.q, "tcp")
+                proposed = ProposedCommand(sample.q, sample.dq, sample.ddq,
+                                           self.kin.fk(sample.q, "tcp")[:3, 3], J @ sample.dq)
+            except (ValueError, IllegalTransition) as exc:
+                self._event(self.supervisor.fault("control", str(exc), now))
+        self._check_worker(now)
+        alive = {n: self._watcher.alive(n) for n in self.cfg.safety.staleness.required_drivers}
+        decision = self.supervisor.on_tick(TickInputs(
+            now_ns=now, joint_state_stamp_ns=self._joint_recv_ns, q_meas=self._q_meas,
+            dq_meas=self._dq_meas,
+            depth_stamp_ns=self._last_depth_recv_ns(),
+            alive=alive, contact=self._contact, estop=self._estop, proposed=proposed))
+        self._contact = False
+        cmd = decision.command
+        if cmd is not None:
+            if decision.resync_follower or not self._seeded:
+                follower.reset(cmd.q, cmd.dq, cmd.ddq)
+                self._seeded = True
+            self._publish("command", protocol.joint_state(now, cmd.q, cmd.dq), now)
+            self._commands_sent += 1
+        for ev in decision.events:
+            self._event(ev)
+        if self.supervisor.scan.state is ScanState.FAULT:
+            self._worker_enabled.clear()
+            if self._termination is None and self._scan_requested:
+                self._termination = "fault"
+                self.summary.termination = "fault"
+                self.summary.steps = self.session.steps
+        if self._ticks % self.cfg.recording.tf_every_ticks == 0 and self._q_meas is not None:
+            self._record_tf(now)
+        if self._ticks % self._status_every == 0:
+            self._publish("status", self._status_msg(now), now)
+
+    def _last_depth_recv_ns(self) -> int | None:
+        seq, rec = self._depth_latest.get()
+        return None if rec is None else rec.recv_ns
+
+    def _check_worker(self, now: int) -> None:
+        since = self._worker_busy_since
+        if since is not None and (now - since) * 1e-9 > self.cfg.perception.step_timeout_s:
+            self._worker_busy_since = None
+            self._event(self.supervisor.fault(
+                "perception_stalled", f"a perception-policy step has run for more than "
+                f"{self.cfg.perception.step_timeout_s} s", now))
+
+    def _event(self, ev: SafetyEvent | None) -> None:
+        if ev is None:
+            return
+        if ev.reaction >= Reaction.FAULT and ev.active:
+            self.summary.faults.append(f"{ev.rule.value}: {ev.detail}")
+        msg = protocol.make(protocol.SAFETY_EVENT, header=protocol.header(ev.stamp_ns, "world"),
+                            rule=_RULE_CODES.get(ev.rule, 0), rule_name=ev.rule.value,
+                            reaction=_REACTION_CODES[ev.reaction] if ev.active else 0,
+                            detail=ev.detail[:1000])
+        self._publish("safety", msg, ev.stamp_ns)
+
+    def _record_tf(self, now: int) -> None:
+        q = self._q_meas
+        T_wb = self.T_world_base
+        T_bf = self.kin.fk(q, "flange")
+        T_bs = self.kin.fk(q, "scanner")
+        T_bt = self.kin.fk(q, "tcp")
+        items = [(now, "world", "base", T_wb), (now, "base", "flange", T_bf),
+                 (now, "flange", "scanner", np.linalg.inv(T_bf) @ T_bs),
+                 (now, "scanner", "tcp", np.linalg.inv(T_bs) @ T_bt)]
+        if self._T_goal is not None:
+            items.append((now, "base", "tcp_target", self._T_goal))
+        self._publish("tf", protocol.tf_message(items), now)
+
+    def _status_msg(self, now: int) -> Any:
+        status = self.supervisor.status()
+        latched = status.latched
+        ring = self._record_ring
+        return protocol.make(
+            protocol.RUNTIME_STATUS, header=protocol.header(now, "world"),
+            state=_STATE_CODES[status.scan_state], fault_latched=latched is not None,
+            fault_code=_RULE_CODES.get(latched.rule, 0) if latched else 0,
+            fault_text=(f"{latched.rule.value}: {latched.detail}"[:1000] if latched else ""),
+            step_index=self.session.steps, termination=_TERMINATION_CODES.get(self._termination, 0),
+            coverage=0.0, control_ticks=self._ticks,
+            control_overruns=self.ticker.stats.overruns if self.ticker else 0,
+            commands_sent=self._commands_sent, joint_states_received=self._joint_latest.seq,
+            depth_frames_received=self._depth_latest.seq,
+            depth_frames_dropped=self.session.drops.total + ring.dropped,
+            messages_rejected=self._rejected)
+
+    # ------------------------------------------------------------------ perception worker
+    def _worker(self) -> None:
+        sys.setswitchinterval(self.cfg.perception.gil_switch_interval_s)
+        poll = self.cfg.perception.poll_s
+        while not self._worker_stop.is_set():
+            if not self._worker_enabled.wait(timeout=0.05):
+                continue
+            for rec in self._joint_ring.drain():
+                try:
+                    stamp, q, dq = protocol.joint_state_arrays(rec.decode())
+                    self.history.push(stamp, q, dq)
+                except ProtocolError:
+                    self._rejected += 1
+            got = self._depth_latest.get_newer(self._depth_seen)
+            if got is None:
+                time.sleep(poll)
+                continue
+            self._depth_seen, rec = got
+            try:
+                self._perceive(rec)
+            except (PolicyError, DepthError, ProtocolError, StampError, ValueError, RuntimeError) as exc:
+                self._loop.call_soon_threadsafe(self._worker_fault, f"{type(exc).__name__}: {exc}")
+            finally:
+                self._worker_busy_since = None
+
+    def _worker_fault(self, text: str) -> None:
+        self._event(self.supervisor.fault("perception", text, time.time_ns()))
+
+    def _perceive(self, rec: bus.Received) -> None:
+        try:
+            stamp, depth = protocol.depth_array(rec.decode())
+            _, info = self._info_latest.get()
+            if info is None:
+                return
+            K = protocol.camera_info_arrays(info.decode())[1]
+        except ProtocolError:
+            self._rejected += 1
+            return
+        # wait briefly for the joint state that brackets the frame's capture stamp
+        deadline = time.monotonic() + 0.03
+        while True:
+            for r in self._joint_ring.drain():
+                try:
+                    s, q, dq = protocol.joint_state_arrays(r.decode())
+                    self.history.push(s, q, dq)
+                except ProtocolError:
+                    self._rejected += 1
+            try:
+                newest = self.history.latest()
+            except StampError:
+                newest = None
+            if (newest is not None and newest.stamp_ns >= stamp) or time.monotonic() > deadline:
+                break
+            time.sleep(0.001)
+        if newest is None:
+            return
+        now = time.time_ns()
+        T_now = self.session.tcp_pose(newest.q)
+        if not self.gate.ready(now, T_now, self.session.target):
+            return
+        if self.session.done or self.supervisor.scan.state is not ScanState.SCANNING:
+            return
+        self._worker_busy_since = now
+        t0 = time.perf_counter()
+        record = self.session.step(DepthFrame(stamp, depth, K), self.history)
+        self._perception_s.append(time.perf_counter() - t0)
+        if record is None:
+            return
+        self.gate.mark(now)
+        T_base_target = self.T_base_world @ record.T_target
+        action_ok = self.supervisor.check_action(record.action_raw, now)
+        workspace = WorkspaceFrame((self.T_base_world @ np.r_[self.workspace.centre_array, 1.0])[:3],
+                                   self.T_base_world[:3, :3])
+        target_ok = self.supervisor.check_target(T_base_target, workspace, now)
+        rejected = not (action_ok.ok and target_ok.ok and record.action_valid)
+        if not rejected:
+            self._target_seq = self._target_slot.seq + 1
+            self._pending_latency[self._target_seq] = rec.recv_ns
+            self._target_slot.put(T_base_target)
+        for verdict in (action_ok, target_ok):
+            if verdict.event is not None:
+                self._loop.call_soon_threadsafe(self._event, verdict.event)
+        self._publish_step(record, rejected, now)
+        if record.step % self.cfg.recording.cloud_every_steps == 0:
+            self._publish_cloud(now)
+        if record.termination is not None:
+            self._loop.call_soon_threadsafe(self._on_terminated, record.termination)
+
+    def _on_terminated(self, termination: str) -> None:
+        if self.supervisor.scan.state is ScanState.SCANNING:
+            self._finish(termination)
+
+    def _publish_step(self, record: Any, rejected: bool, now: int) -> None:
+        raw = np.full(6, np.nan, np.float32)
+        a = np.asarray(record.action_raw, dtype=np.float64).reshape(-1)
+        raw[:min(6, a.size)] = a[:6]
+        msg = protocol.make(
+            protocol.POLICY_STEP, header=protocol.header(record.frame_stamp_ns, "world"),
+            step_index=record.step, raw_action=raw,
+            scaled_action=np.asarray(record.action_scaled, np.float32),
+            target_pose=protocol.pose_msg(record.T_target), action_rejected=rejected,
+            termination=_TERMINATION_CODES.get(record.termination, 0), coverage=0.0)
+        self._publish("step", msg, now)
+        self._publish("target", protocol.pose_stamped(now, record.T_target, "world"), now)
+
+    def _publish_cloud(self, now: int) -> None:
+        memory = self.session.memory
+        if memory is None:
+            return
+        cloud = np.asarray(memory.cloud(), dtype=np.float32)
+        self._publish("cloud", protocol.pointcloud2(now, cloud, "world"), now)
+
+    # ------------------------------------------------------------------ recorder thread
+    def _record_loop(self) -> None:
+        while True:
+            stop = self._record_stop.wait(0.02)
+            for item in self._record_ring.drain():
+                _, key, typename, payload, t = item
+                if self._recorder is not None:
+                    try:
+                        self._recorder.record(key, typename, payload, t)
+                    except OSError as exc:  # disk full or gone: stop safely, say so
+                        self._recorder = None
+                        self._loop.call_soon_threadsafe(self._worker_fault, f"recording failed: {exc}")
+            if stop:
+                return
+
+    # ------------------------------------------------------------------ lifecycle
+    async def run(self, once: bool = False, start: dict[str, Any] | None = None,
+                  notifier: Any = None) -> RunSummary:
+        """Serve until :meth:`shutdown` (or, with ``once``, until one scan has ended and retracted).
+
+        Args:
+            once: start a scan at once (with ``start`` parameters) and return when it is over.
+            notifier: an :class:`~oralscan.runtime.sd_notify.Notifier` for readiness/watchdog.
+        """
+        self._loop = asyncio.get_running_loop()
+        if self.run_dir is not None:
+            self._recorder = Recorder(self.run_dir / "scan.mcap", self.cfg.recording.mcap,
+                                      metadata={"namespace": self.cfg.bus.namespace})
+            self.summary.recording = str(self.run_dir / "scan.mcap")
+        self._open_bus()
+        self._threads = [threading.Thread(target=self._worker, name="perception", daemon=True),
+                         threading.Thread(target=self._record_loop, name="recorder", daemon=True)]
+        for t in self._threads:
+            t.start()
+        self.ticker = Ticker(self._loop, self.dt, self._tick, name="control-ticker")
+        self.ticker.start()
+        if notifier is not None:
+            notifier.ready("serving")
+        try:
+            if once:
+                await self._wait_ready()
+                self.start_scan(start)
+            while not (once and self.finished.is_set()) and not self._stopping:
+                await asyncio.sleep(0.1 if notifier is None or notifier.watchdog_s is None
+                                    else min(0.1, notifier.watchdog_s / 3))
+                if notifier is not None:
+                    notifier.watchdog()
+                if once and self.supervisor.scan.state is ScanState.FAULT and self._fault_settled():
+                    break
+        finally:
+            await self._shutdown()
+        return self.summary
+
+    async def _wait_ready(self, timeout_s: float = 30.0) -> None:
+        """Wait for the drivers' liveliness, a joint state and a first command."""
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            alive = all(self._watcher.alive(n) for n in self.cfg.safety.staleness.required_drivers)
+            if alive and self._q_meas is not None and self.supervisor.last_command is not None:
+                return
+            await asyncio.sleep(0.05)
+        raise TimeoutError(f"drivers {list(self.cfg.safety.staleness.required_drivers)} did not come up "
+                           f"within {timeout_s} s (alive: {sorted(self._watcher.nodes())}, "
+                           f"joint state seen: {self._q_meas is not None})")
+
+    def _fault_settled(self) -> bool:
+        last = self.supervisor.last_command
+        return last is None or (not np.any(last.dq) and not np.any(last.ddq))
+
+    def request_stop(self) -> None:
+        """Ask :meth:`run` to return (SIGTERM): it brakes, finalizes the recording, closes."""
+        self._stopping = True
+
+    async def _shutdown(self) -> None:
+        if self.supervisor.scan.state in (ScanState.SCANNING, ScanState.APPROACH, ScanState.RETRACT):
+            self._event(self.supervisor.fault("shutdown", "service stopping", time.time_ns()))
+            deadline = time.monotonic() + 2.0
+            while not self._fault_settled() and time.monotonic() < deadline:
+                await asyncio.sleep(self.dt)
+        if self.ticker is not None:
+            self.ticker.stop()
+        self._worker_stop.set()
+        self._worker_enabled.set()
+        self._publish("status", self._status_msg(time.time_ns()), time.time_ns())
+        self._record_stop.set()
+        for t in self._threads:
+            t.join(timeout=2.0)
+        self._close_bus()
+        self._fill_summary()
+        if self._recorder is not None:
+            self._recorder.close()
+
+    def _fill_summary(self) -> None:
+        s = self.summary
+        if self.ticker is not None:
+            s.control = self.ticker.stats.summary()
+        s.perception = {"step": percentile_summary(self._perception_s),
+                        "drops": self.session.drops.as_dict(),
+                        "invalid_actions": self.session.invalid_actions}
+        s.latency = {"frame_to_command": percentile_summary(self._latency_s)}
+        s.counters = {"commands_sent": self._commands_sent, "messages_rejected": self._rejected,
+                      "joint_states": self._joint_latest.seq, "depth_frames": self._depth_latest.seq,
+                      "record_ring_dropped": self._record_ring.dropped}
+        if self.session.steps and not s.steps:
+            s.steps = self.session.steps

@@ -1,0 +1,366 @@
+"""``oralscan-twin``: the digital twin behind the same bus messages as the real drivers.
+
+The twin runs the production drivers on simulated hardware:
+
+* the FR3 driver (:class:`~oralscan.drivers.fr3.driver.FR3Driver`, with its 1 kHz ruckig streamer)
+  on :class:`TwinArm`, the MuJoCo world as a pylibfranka robot, paced to the wall clock —
+  ``joint_states`` ≥ 100 Hz, ``arm/status``, liveliness ``fr3_driver``, consuming ``joint_command``;
+* the scanner driver (:class:`~oralscan.drivers.scanner.driver.ScannerDriver`) on
+  :class:`TwinDepthSource`, the simulated scanner looking from the arm's current scanner pose at
+  20 Hz — ``scanner/depth`` + ``camera_info``, liveliness ``scanner_driver``;
+* scanner–jaw contacts from MuJoCo on ``twin/contact``;
+* an evaluator: it follows the runtime's ``policy_step`` messages, feeds the coverage tracker with
+  exactly the frames the runtime decided on (seen from their true poses), and when the scan is
+  over scores the runtime's final reconstruction (``runtime/cloud``) with the paper's metrics —
+  ``metrics.json``, ``coverage.png`` (coverage over steps) and ``reconstruction.png`` (the cloud
+  coloured by per-tooth coverage) in ``--run-dir``.
+
+Clock: the driver is given the clock ``t0 + simulation time``, so joint-state stamps and depth
+capture stamps are exactly consistent (both are ``t0 +`` the simulation time of the state they
+show), and with real-time pacing they track the host clock.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import signal
+import sys
+import threading
+import time
+from collections import deque
+from pathlib import Path
+from typing import Iterator
+
+import numpy as np
+
+from oralscan.drivers import bus, protocol
+from oralscan.drivers.fr3.driver import FR3Driver
+from oralscan.drivers.protocol import Keys, ProtocolError
+from oralscan.drivers.scanner.driver import ScannerDriver
+from oralscan.drivers.scanner.source import DepthSource, Intrinsics
+from oralscan.runtime.kinematics import Kinematics
+from oralscan.sim_twin.coverage import CoverageConfig, CoverageTracker
+from oralscan.sim_twin.jaws import JawModel, ReferenceSurfaces, generate_jaw, load_teeth3ds
+from oralscan.sim_twin.jaws.splits import HELD_OUT_SEEDS, TRAIN_SEEDS
+from oralscan.sim_twin.metrics import episode_metrics
+from oralscan.sim_twin.mujoco_robot import MujocoRobot
+from oralscan.sim_twin.scanner import SimScanner, SimScannerConfig, depth_to_points
+from oralscan.sim_twin.world import World
+
+__all__ = ["TwinArm", "TwinDepthSource", "Evaluator", "resolve_jaw", "main"]
+
+# The runtime's RuntimeStatus states that mean "the scan is over".
+_STATE_DONE, _STATE_FAULT, _STATE_RETRACT, _STATE_SCANNING = 3, 4, 5, 2
+
+
+def resolve_jaw(spec: str, arch: str = "lower") -> JawModel:
+    """A jaw from ``held-out:N``, ``train:N``, ``seed:N`` or a Teeth3DS ``.obj`` path.
+
+    Raises:
+        ValueError: an unknown form or an index outside the split.
+    """
+    if spec.endswith(".obj"):
+        return load_teeth3ds(spec)
+    kind, _, num = spec.partition(":")
+    try:
+        n = int(num)
+    except ValueError:
+        raise ValueError(f"jaw {spec!r}: expected held-out:N, train:N, seed:N or a .obj file") from None
+    seeds = {"held-out": HELD_OUT_SEEDS, "train": TRAIN_SEEDS}.get(kind)
+    if kind == "seed":
+        return generate_jaw(n, arch)
+    if seeds is None:
+        raise ValueError(f"jaw {spec!r}: unknown kind {kind!r} (held-out, train, seed or a .obj file)")
+    if not 0 <= n < len(seeds):
+        raise ValueError(f"jaw {spec!r}: index {n} outside the {kind} split (0..{len(seeds) - 1})")
+    return generate_jaw(int(seeds[n]), arch)
+
+
+class TwinArm(MujocoRobot):
+    """:class:`MujocoRobot` that also keeps the latest (time, q) and the world's contacts for the
+    other twin threads (the world itself is stepped only by the driver's thread)."""
+
+    def __init__(self, world: World, realtime: bool = True) -> None:
+        super().__init__(world, realtime=realtime)
+        self._snap_lock = threading.Lock()
+        self._snapshot: tuple[int, np.ndarray] = (world.time_ns, world.q.copy())
+        self.contacts: deque = deque(maxlen=1000)
+
+    def _advance(self) -> None:
+        super()._advance()
+        events = self.world.contacts()
+        q = self.world.q.copy()
+        with self._snap_lock:
+            self._snapshot = (self.world.time_ns, q)
+            self.contacts.extend(events)
+
+    def snapshot(self) -> tuple[int, np.ndarray]:
+        """(simulation time ns, q (7,) rad) of the latest physics period."""
+        with self._snap_lock:
+            return self._snapshot
+
+    def take_contacts(self) -> list:
+        with self._snap_lock:
+            out = list(self.contacts)
+            self.contacts.clear()
+        return out
+
+
+class TwinDepthSource(DepthSource):
+    """The simulated scanner as a scanner-driver depth source.
+
+    Every ``period_s`` of simulation time it renders the jaw from the scanner pose of the arm's
+    latest state (FK of the same URDF the world uses) and yields it stamped ``t0 + sim time``.
+    It also keeps the recent frames' world points for the evaluator.
+    """
+
+    def __init__(self, arm: TwinArm, scanner: SimScanner, kinematics: Kinematics, t0_ns: int,
+                 period_s: float = 0.05, seed: int = 0) -> None:
+        self.arm, self.scanner, self.kin, self.t0_ns = arm, scanner, kinematics, t0_ns
+        self.period_ns = int(period_s * 1e9)
+        self._rng = np.random.default_rng(seed)
+        self._closed = threading.Event()
+        self.frames_by_stamp: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+        self._order: deque[int] = deque()
+        self._lock = threading.Lock()
+
+    def open(self) -> None:
+        self._closed.clear()
+
+    def intrinsics(self) -> Intrinsics:
+        c = self.scanner.camera_info
+        return Intrinsics(K=c.K, width=c.width, height=c.height, frame_id="scanner")
+
+    def frames(self) -> Iterator[tuple[int, np.ndarray]]:
+        next_t = self.arm.snapshot()[0] + self.period_ns
+        while not self._closed.is_set():
+            t, q = self.arm.snapshot()
+            if t < next_t:
+                time.sleep(0.001)
+                continue
+            next_t += self.period_ns * max(1, (t - next_t) // self.period_ns + 1)
+            T_ws = self.kin.fk(q, "scanner")  # world = base in the twin
+            depth = self.scanner.render(T_ws, self._rng)
+            stamp = self.t0_ns + t
+            pts = depth_to_points(depth, self.scanner.K)
+            world = pts @ T_ws[:3, :3].T + T_ws[:3, 3]
+            with self._lock:
+                self.frames_by_stamp[stamp] = (world, T_ws)
+                self._order.append(stamp)
+                while len(self._order) > 200:
+                    self.frames_by_stamp.pop(self._order.popleft(), None)
+            yield stamp, depth
+
+    def frame(self, stamp: int) -> tuple[np.ndarray, np.ndarray] | None:
+        """(points (P, 3) world, T_world_scanner) of a recent frame, or None if not kept."""
+        with self._lock:
+            return self.frames_by_stamp.get(stamp)
+
+    def close(self) -> None:
+        self._closed.set()
+
+
+class Evaluator:
+    """Scores the runtime's scan against the twin's ground truth (see the module docstring)."""
+
+    def __init__(self, jaw: JawModel, T_world_jaw: np.ndarray, source: TwinDepthSource, keys: Keys,
+                 run_dir: Path | None, horizon_hint: int = 150) -> None:
+        self.jaw = jaw
+        self.reference = ReferenceSurfaces.from_jaw(jaw)
+        self.T_world_jaw = T_world_jaw
+        self.cov_cfg = CoverageConfig()
+        self.tracker = CoverageTracker(self.reference, self.cov_cfg, T_world_ref=T_world_jaw)
+        self.source, self.keys, self.run_dir = source, keys, run_dir
+        self.c_bar: list[float] = []
+        self.horizon = horizon_hint
+        self.cloud: np.ndarray | None = None
+        self.scanning_seen = False
+        self.done = threading.Event()
+        self.metrics: dict | None = None
+        self._steps: bus.RingBuffer[bus.Received] = bus.RingBuffer(1024)
+        self._cloud: bus.LatestSlot[bus.Received] = bus.LatestSlot()
+        self._status: bus.LatestSlot[bus.Received] = bus.LatestSlot()
+
+    def subscribe(self, session) -> list:
+        k = self.keys
+        return [bus.subscribe(session, k.policy_step, protocol.POLICY_STEP, self._steps.put),
+                bus.subscribe(session, k.cloud, protocol.POINT_CLOUD2, self._cloud.put),
+                bus.subscribe(session, k.status, protocol.RUNTIME_STATUS, self._status.put)]
+
+    def run(self, stop: threading.Event) -> None:
+        """Evaluator thread: consume steps; score once the runtime reports the scan over."""
+        while not stop.wait(0.02):
+            for rec in self._steps.drain():
+                try:
+                    msg = rec.decode()
+                except ProtocolError:
+                    continue
+                frame = self.source.frame(protocol.stamp_ns(msg))
+                if frame is not None:
+                    self.tracker.update(frame[0], frame[1])
+                self.c_bar.append(self.tracker.c_bar)
+            _, status = self._status.get()
+            if status is None:
+                continue
+            try:
+                st = status.decode()
+            except ProtocolError:
+                continue
+            if st.state == _STATE_SCANNING:
+                self.scanning_seen = True
+            if self.scanning_seen and st.state in (_STATE_DONE, _STATE_RETRACT, _STATE_FAULT, 0) \
+                    and self.metrics is None:
+                termination = {1: "success", 2: "horizon", 3: "far", 4: "stopped", 5: "fault"}.get(
+                    int(st.termination), "fault" if st.state == _STATE_FAULT else "stopped")
+                time.sleep(0.3)  # the final cloud is published just before the state changes
+                self._finish(termination)
+
+    def _finish(self, termination: str) -> None:
+        _, rec = self._cloud.get()
+        cloud = np.zeros((0, 3))
+        if rec is not None:
+            try:
+                cloud = protocol.pointcloud2_arrays(rec.decode())[1]
+            except ProtocolError:
+                pass
+        # metrics are computed in the jaw frame (the reference's frame)
+        T_jw = np.linalg.inv(self.T_world_jaw)
+        P = cloud @ T_jw[:3, :3].T + T_jw[:3, 3] if len(cloud) else np.zeros((0, 3))
+        m = None
+        if len(P):
+            em = episode_metrics(P, self.reference, self.c_bar or [0.0], self.horizon,
+                                 self.cov_cfg.tau_cov, termination)
+            m = {"chamfer_distance": em.chamfer, "avg_coverage": em.avg_coverage, "c_teeth": em.c_teeth,
+                 "c_adj_gum": em.c_adj_gum, "auc": em.auc, "q10": em.q10, "success": em.success,
+                 "per_tooth": dict(zip([int(t) for t in em.tooth_ids], em.per_tooth)),
+                 "steps": em.executed_steps, "horizon": em.horizon, "termination": termination,
+                 "tau_cov": self.cov_cfg.tau_cov, "jaw": self.jaw.id, "points": int(len(P)),
+                 "coverage_over_steps": self.c_bar}
+        else:
+            m = {"termination": termination, "jaw": self.jaw.id, "points": 0, "steps": len(self.c_bar),
+                 "avg_coverage": 0.0, "q10": 0.0, "success": False, "coverage_over_steps": self.c_bar}
+        self.metrics = m
+        if self.run_dir is not None:
+            self._write(m, P)
+        self.done.set()
+
+    def _write(self, m: dict, P: np.ndarray) -> None:
+        import matplotlib
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+
+        fig, ax = plt.subplots(figsize=(6, 3.5))
+        ax.plot(np.arange(1, len(self.c_bar) + 1), self.c_bar, lw=2)
+        ax.set_xlabel("decision step")
+        ax.set_ylabel("average coverage c̄")
+        ax.set_ylim(0, 1)
+        ax.set_title(f"coverage over steps — {self.jaw.id} ({m['termination']})")
+        ax.grid(alpha=0.3)
+        fig.tight_layout()
+        fig.savefig(self.run_dir / "coverage.png", dpi=110)
+        plt.close(fig)
+        if len(P):
+            # colour each reconstructed point by the final coverage of the nearest tooth
+            ref = self.reference
+            per = m["per_tooth"]
+            from oralscan.sim_twin.metrics import nearest_distances  # noqa: F401 (same KD search)
+            idx = _nearest_index(ref.points, P)
+            tooth = ref.tooth[idx]
+            cov = np.array([per.get(int(t), np.nan) if t else np.nan for t in tooth])
+            fig, ax = plt.subplots(figsize=(6, 5))
+            ax.scatter(ref.points[:, 0] * 1e3, ref.points[:, 1] * 1e3, s=0.2, c="0.85")
+            sc = ax.scatter(P[:, 0] * 1e3, P[:, 1] * 1e3, s=0.5, c=cov, cmap="RdYlGn", vmin=0, vmax=1)
+            fig.colorbar(sc, ax=ax, label="per-tooth coverage")
+            ax.set_aspect("equal")
+            ax.set_xlabel("x (mm)")
+            ax.set_ylabel("y (mm)")
+            ax.set_title("reconstruction (occlusal view), grey = reference")
+            fig.tight_layout()
+            fig.savefig(self.run_dir / "reconstruction.png", dpi=110)
+            plt.close(fig)
+        (self.run_dir / "metrics.json").write_text(json.dumps(m, indent=2))
+
+
+def _nearest_index(base: np.ndarray, query: np.ndarray) -> np.ndarray:
+    """Index into ``base`` (N, 3) of the nearest point to each ``query`` (M, 3) (open3d KD-tree)."""
+    import open3d as o3d
+    nns = o3d.core.nns.NearestNeighborSearch(o3d.core.Tensor(np.ascontiguousarray(base, np.float64)))
+    nns.knn_index()
+    idx, _ = nns.knn_search(o3d.core.Tensor(np.ascontiguousarray(query, np.float64)), 1)
+    return idx.numpy()[:, 0].astype(np.int64)
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="oralscan-twin", description=__doc__.split("\n\n")[0])
+    p.add_argument("--connect", action="append", default=[], help="Zenoh endpoint(s) to connect to")
+    p.add_argument("--listen", action="append", default=[], help="Zenoh endpoint(s) to listen on")
+    p.add_argument("--namespace", default="oralscan")
+    p.add_argument("--jaw", default="held-out:0", help="held-out:N, train:N, seed:N or a Teeth3DS .obj")
+    p.add_argument("--arch", choices=("lower", "upper"), default="lower")
+    p.add_argument("--centre", type=float, nargs=3, default=(0.5, 0.0, 0.2),
+                   help="where the jaw's dental centre sits in world (m)")
+    p.add_argument("--run-dir", type=Path, default=None, help="write metrics.json and pictures here")
+    p.add_argument("--no-noise", action="store_true", help="switch the scanner noise model off")
+    p.add_argument("--seed", type=int, default=0, help="scanner noise seed")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = _parser().parse_args(argv)
+    try:
+        jaw = resolve_jaw(args.jaw, args.arch)
+    except (ValueError, OSError) as exc:
+        print(f"oralscan-twin: {exc}", file=sys.stderr)
+        return 2
+    keys = Keys(args.namespace)
+    T_world_jaw = np.eye(4)
+    T_world_jaw[:3, 3] = args.centre
+    verts_w = jaw.vertices @ T_world_jaw[:3, :3].T + T_world_jaw[:3, 3]
+    world = World(np.array(jaw.vertices), np.array(jaw.faces), T_world_jaw)
+    kin = Kinematics()
+    q0 = np.array([0.0, -0.785398, 0.0, -2.356194, 0.0, 1.570796, 0.785398])
+    world.reset(q0)
+    arm = TwinArm(world, realtime=True)
+    scanner = SimScanner(SimScannerConfig(noise=not args.no_noise))
+    scanner.set_mesh(verts_w, np.array(jaw.faces))
+    t0 = time.time_ns() - world.time_ns
+    source = TwinDepthSource(arm, scanner, kin, t0, seed=args.seed)
+    stop = threading.Event()
+    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    signal.signal(signal.SIGINT, lambda *_: stop.set())
+    with bus.open_session(listen=args.listen, connect=args.connect) as session:
+        driver = FR3Driver(session, arm, keys=keys, clock=lambda: t0 + world.time_ns)
+        scan_driver = ScannerDriver(session, source, keys)
+        evaluator = Evaluator(jaw, T_world_jaw, source, keys, args.run_dir)
+        subs = evaluator.subscribe(session)
+        contact_pub = bus.Publisher(session, keys.contact, protocol.CONTACT_EVENT)
+        driver.start()
+        threads = [threading.Thread(target=scan_driver.run, name="scanner-driver", daemon=True),
+                   threading.Thread(target=evaluator.run, args=(stop,), name="evaluator", daemon=True)]
+        for t in threads:
+            t.start()
+        try:
+            while not stop.wait(0.01):
+                for ev in arm.take_contacts():
+                    T = world.T_world_frame("scanner")
+                    contact_pub.put(protocol.make(
+                        protocol.CONTACT_EVENT, header=protocol.header(t0 + ev.time_ns, "world"),
+                        body_a=str(ev.robot_geom), body_b=str(ev.jaw_geom),
+                        position=protocol.msg_class("geometry_msgs/msg/Point")(x=T[0, 3], y=T[1, 3], z=T[2, 3]),
+                        penetration=max(float(ev.penetration), 0.0)))
+                if evaluator.done.is_set() and args.run_dir is not None:
+                    pass  # keep serving the arm until the runtime stops us
+        finally:
+            scan_driver.stop()
+            source.close()
+            driver.stop()
+            for t in threads:
+                t.join(timeout=2.0)
+            for s in subs:
+                s.undeclare()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
