@@ -84,7 +84,11 @@ def _check_number(key: str, value: Any, meta: Mapping[str, Any], want_int: bool)
             value = int(value)
         else:
             raise ConfigError(f"{key} = {value!r} must be an integer")
-    if not math.isfinite(value):
+    try:
+        finite = math.isfinite(value)
+    except OverflowError:  # an integer beyond the float range
+        raise ConfigError(f"{key} = {str(value)[:20]}... is out of range: {_range_text(meta)}") from None
+    if not finite:
         raise ConfigError(f"{key} = {value!r} must be finite")
     lo, hi = meta.get("lo"), meta.get("hi")
     bad_lo = lo is not None and (value <= lo if meta.get("lo_open") else value < lo)

@@ -623,10 +623,16 @@ def validate(typename: str, msg: Any) -> None:
     _check_known(typename)
     if getattr(msg, "__msgtype__", None) != typename:
         raise ProtocolError(f"{typename}: got a {getattr(msg, '__msgtype__', type(msg).__name__)}")
-    _check_finite_tree(typename, typename, msg, "")
-    check = _VALIDATORS.get(typename)
-    if check is not None:
-        check(typename, msg)
+    try:
+        _check_finite_tree(typename, typename, msg, "")
+        check = _VALIDATORS.get(typename)
+        if check is not None:
+            check(typename, msg)
+    except ProtocolError:
+        raise
+    except (AttributeError, TypeError, IndexError, ValueError, KeyError) as exc:
+        # a field of the wrong type or size (only possible for messages built in-process)
+        raise ProtocolError(f"{typename}: malformed field: {type(exc).__name__}: {exc}") from exc
 
 
 # --------------------------------------------------------------------------------------------

@@ -368,8 +368,8 @@ def write_router_config(path: str | Path, listen: Iterable[str], router: RouterS
 
 
 def _resolve(cfg: NodeSecurity, base: Path) -> NodeSecurity:
-    changes = {name: str((base / getattr(cfg, name)).resolve())
-               for name in _PATH_FIELDS if getattr(cfg, name) and not Path(getattr(cfg, name)).is_absolute()}
+    changes = {name: str((base / getattr(cfg, name)).resolve()) for name in _PATH_FIELDS
+               if getattr(cfg, name) and not Path(getattr(cfg, name)).is_absolute()}
     return dataclasses.replace(cfg, **changes)
 
 

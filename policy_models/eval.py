@@ -162,13 +162,57 @@ _CACHE: dict[str, Any] = {}
 
 
 def _rollout(jaw: JawRef, cfg: RolloutConfig) -> LockstepRollout:
-    """The rollout for ``jaw`` (the last jaw's is kept per process: tasks come jaw by jaw)."""
-    key = (jaw, cfg.reference_spacing, cfg.mujoco)
+    """The rollout for ``jaw`` and ``cfg`` up to the seed (each process keeps the last one:
+    tasks come jaw by jaw)."""
+    key = (jaw, replace(cfg, seed=0))
     if _CACHE.get("key") != key:
         _CACHE["key"], _CACHE["rollout"] = key, LockstepRollout(jaw.build(), cfg)
-    rollout = _CACHE["rollout"]
-    rollout.cfg = cfg       # per-episode seed; geometry settings are part of the cache key
-    return rollout
+    return _CACHE["rollout"]
+
+
+class McapObserver:
+    """Writes one lockstep episode to MCAP (:class:`~oralscan.runtime.recorder.Recorder`, sim
+    time stamps): joint states every tick; per decision the depth frame, the TF world → scanner,
+    the policy step and the TCP target; camera info once; the final cloud at :meth:`close`."""
+
+    def __init__(self, path: Path, metadata: dict[str, str]) -> None:
+        from oralscan.drivers import protocol
+        from oralscan.runtime.recorder import Recorder
+        self.p = protocol
+        self.keys = protocol.Keys()
+        self.path = Path(path)
+        self.rec = Recorder(self.path, metadata=metadata)
+        self._t = 0
+        self._info = False
+
+    def on_tick(self, stamp_ns: int, q: np.ndarray, dq: np.ndarray) -> None:
+        self._t = int(stamp_ns)
+        self.rec.record_msg(self.keys.joint_states, self.p.JOINT_STATE, self.p.joint_state(stamp_ns, q, dq), stamp_ns)
+
+    def on_step(self, frame, T_world_scanner: np.ndarray, record, c_bar: float) -> None:
+        p, k, t = self.p, self.keys, int(frame.stamp_ns)
+        if not self._info:
+            H, W = frame.depth.shape
+            self.rec.record_msg(k.camera_info, p.CAMERA_INFO, p.camera_info(t, frame.K, W, H), t)
+            self._info = True
+        self.rec.record_msg(k.depth, p.IMAGE, p.depth_image(t, frame.depth), t)
+        self.rec.record_msg(k.tf, p.TF_MESSAGE, p.tf_message([(t, "world", "scanner", T_world_scanner)]), t)
+        codes = {None: 0, "success": 1, "horizon": 2, "far": 3}
+        step = p.make(p.POLICY_STEP, header=p.header(t, "world"), step_index=record.step,
+                      raw_action=np.asarray(record.action_raw, dtype=np.float32).reshape(-1)[:6] if record.action_valid
+                      else np.full(6, np.nan, dtype=np.float32),
+                      scaled_action=np.asarray(record.action_scaled, dtype=np.float32),
+                      target_pose=p.pose_msg(record.T_target), termination=codes.get(record.termination, 0),
+                      coverage=float(c_bar))
+        self.rec.record_msg(k.policy_step, p.POLICY_STEP, step, t)
+        self.rec.record_msg(k.tcp_target, p.POSE_STAMPED, p.pose_stamped(t, record.T_target), t)
+
+    def close(self, cloud: np.ndarray | None = None) -> None:
+        """Write the final cloud (if given) and finish the file."""
+        if cloud is not None and len(cloud):
+            self.rec.record_msg(self.keys.cloud, self.p.POINT_CLOUD2,
+                                self.p.pointcloud2(self._t, np.asarray(cloud, dtype=np.float32)), self._t)
+        self.rec.close()
 
 
 def _slug(text: str) -> str:
@@ -189,15 +233,15 @@ def run_episode(task: dict[str, Any]) -> dict[str, Any]:
     name = f"{task['episode']:03d}_{_slug(task['jaw'].jaw_id)}"
     observer = None
     if task["mcap"]:
-        from oralscan.policy_models.eval_mcap import McapObserver
         observer = McapObserver(out / "mcap" / _slug(task["label"]) / f"{name}.mcap",
                                 {"jaw": task["jaw"].jaw_id, "policy": task["label"],
                                  "horizon": str(settings.horizon), "tau_cov": repr(settings.tau_cov)})
+    result = None
     try:
-        result = rollout.run(policy, task["label"], observer)
+        result = rollout.run(policy, task["label"], observer, seed=cfg.seed)
     finally:
         if observer is not None:
-            observer.close(rollout)
+            observer.close(cloud=None if result is None else result.reconstruction)
     npz = result.save_npz(out / "episodes" / _slug(task["label"]) / f"{name}.npz")
     return _row(result, task, npz.relative_to(out),
                 None if observer is None else observer.path.relative_to(out))

@@ -74,17 +74,26 @@ class ControlConfig:
                                  doc="approach / retract waypoint reached within this TCP rotation error")
     waypoint_timeout_s: float = param(20.0, lo=0.5, hi=600.0, unit="s",
                                       doc="an approach or retract waypoint not reached in this time faults")
+    realtime_priority: int = param(
+        0, lo=0, hi=99,
+        doc="SCHED_FIFO priority of the control tick's timer thread and the event-loop thread "
+            "(0: normal scheduling; needs CAP_SYS_NICE or an rtprio limit, e.g. LimitRTPRIO=)")
 
 
 @dataclass(frozen=True)
 class PerceptionConfig:
     """The perception-policy worker (section ``perception``)."""
 
-    poll_s: float = param(0.002, lo=0.0002, hi=0.05, unit="s",
-                          doc="how often the worker looks for a new depth frame")
+    poll_s: float = param(0.05, lo=0.001, hi=1.0, unit="s",
+                          doc="the worker sleeps until a depth frame arrives; it re-checks its stop "
+                              "flag at least this often")
     gil_switch_interval_s: float = param(
-        0.0005, lo=0.0001, hi=0.01, unit="s",
-        doc="sys.setswitchinterval: shorter lets the control loop preempt the worker sooner")
+        0.0002, lo=0.00005, hi=0.01, unit="s",
+        doc="sys.setswitchinterval (process-wide): how long a thread that wants the GIL waits "
+            "before the holder is asked to drop it; shorter lets the control tick in sooner")
+    joint_wait_s: float = param(
+        0.03, lo=0.0, hi=0.5, unit="s",
+        doc="how long a frame waits for the joint state that brackets its capture stamp")
     step_timeout_s: float = param(1.0, lo=0.05, hi=30.0, unit="s",
                                   doc="a perception-policy step running longer than this is a fault")
 

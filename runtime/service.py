@@ -24,7 +24,9 @@ drivers stamp in it too). Ticks are scheduled on the monotonic clock.
 from __future__ import annotations
 
 import asyncio
+import gc
 import json
+import os
 import sys
 import threading
 import time
@@ -49,7 +51,7 @@ from oralscan.runtime.safety import (ProposedCommand, Reaction, ResetRefused, Ru
                                      Supervisor, TickInputs, WorkspaceFrame)
 from oralscan.runtime.session import DecisionGate, ScanSession
 from oralscan.runtime.state_machine import IllegalTransition, ScanState
-from oralscan.runtime.ticker import Ticker, percentile_summary
+from oralscan.runtime.ticker import Ticker, percentile_summary, set_realtime_priority
 from oralscan.runtime.trajectory import TrajectoryGenerator
 from oralscan.runtime.workspace import WorkspaceConfig
 
@@ -69,6 +71,16 @@ _RULE_CODES = {
     Rule.ACTION_NONFINITE: 9, Rule.ACTION_RANGE: 9, Rule.TARGET_INVALID: 9, Rule.CONTACT: 10,
     Rule.ESTOP: 11, Rule.EXTERNAL_FAULT: 12,
 }
+
+
+class _EventSetter:
+    """A sink that only sets an event (wakes the perception worker); never blocks."""
+
+    def __init__(self, event: threading.Event) -> None:
+        self._event = event
+
+    def put(self, _item: Any) -> None:
+        self._event.set()
 
 
 @dataclass
@@ -135,6 +147,7 @@ class RuntimeService:
         self._joint_latest: bus.LatestSlot[bus.Received] = bus.LatestSlot()
         self._joint_ring: bus.RingBuffer[bus.Received] = bus.RingBuffer(512)
         self._depth_latest: bus.LatestSlot[bus.Received] = bus.LatestSlot()
+        self._depth_arrived = threading.Event()       # set by the depth callback, wakes the worker
         self._info_latest: bus.LatestSlot[bus.Received] = bus.LatestSlot()
         self._estop_latest: bus.LatestSlot[bus.Received] = bus.LatestSlot()
         self._contact_latest: bus.LatestSlot[bus.Received] = bus.LatestSlot()
@@ -183,6 +196,9 @@ class RuntimeService:
         self._queryables: list[Any] = []
         self.ticker: Ticker | None = None
         self._threads: list[threading.Thread] = []
+        self._switch_interval = sys.getswitchinterval()
+        self._sched: tuple[int, Any] | None = None
+        self.priority_error: str | None = None
 
     # ------------------------------------------------------------------ bus setup / teardown
     def _sink(self, *targets):
@@ -198,7 +214,7 @@ class RuntimeService:
         k, z = self.keys, self._z
         self._subs = [
             bus.subscribe(z, k.joint_states, protocol.JOINT_STATE, self._sink(self._joint_latest, self._joint_ring)),
-            bus.subscribe(z, k.depth, protocol.IMAGE, self._sink(self._depth_latest)),
+            bus.subscribe(z, k.depth, protocol.IMAGE, self._sink(self._depth_latest, _EventSetter(self._depth_arrived))),
             bus.subscribe(z, k.camera_info, protocol.CAMERA_INFO, self._sink(self._info_latest)),
             bus.subscribe(z, k.estop, protocol.ESTOP, self._sink(self._estop_latest)),
             bus.subscribe(z, k.contact, protocol.CONTACT_EVENT, self._sink(self._contact_latest)),
@@ -558,21 +574,26 @@ class RuntimeService:
             messages_rejected=self._rejected)
 
     # ------------------------------------------------------------------ perception worker
+    def _drain_joint_ring(self) -> None:
+        """Decode the joint states that arrived since the last call into the history (worker)."""
+        for rec in self._joint_ring.drain():
+            try:
+                stamp, q, dq = protocol.joint_state_arrays(rec.decode())
+                self.history.push(stamp, q, dq)
+            except (ProtocolError, ValueError):
+                self._rejected += 1
+
     def _worker(self) -> None:
-        sys.setswitchinterval(self.cfg.perception.gil_switch_interval_s)
+        """Perception worker: sleeps until a depth frame arrives, then perceives and decides."""
         poll = self.cfg.perception.poll_s
         while not self._worker_stop.is_set():
-            if not self._worker_enabled.wait(timeout=0.05):
-                continue
-            for rec in self._joint_ring.drain():
-                try:
-                    stamp, q, dq = protocol.joint_state_arrays(rec.decode())
-                    self.history.push(stamp, q, dq)
-                except ProtocolError:
-                    self._rejected += 1
+            if not self._worker_enabled.wait(timeout=poll):
+                continue  # not scanning: the bounded joint ring keeps the last seconds
+            self._depth_arrived.wait(timeout=poll)
+            self._depth_arrived.clear()
+            self._drain_joint_ring()
             got = self._depth_latest.get_newer(self._depth_seen)
             if got is None:
-                time.sleep(poll)
                 continue
             self._depth_seen, rec = got
             try:
@@ -596,21 +617,16 @@ class RuntimeService:
             self._rejected += 1
             return
         # wait briefly for the joint state that brackets the frame's capture stamp
-        deadline = time.monotonic() + 0.03
+        deadline = time.monotonic() + self.cfg.perception.joint_wait_s
         while True:
-            for r in self._joint_ring.drain():
-                try:
-                    s, q, dq = protocol.joint_state_arrays(r.decode())
-                    self.history.push(s, q, dq)
-                except ProtocolError:
-                    self._rejected += 1
+            self._drain_joint_ring()
             try:
                 newest = self.history.latest()
             except StampError:
                 newest = None
             if (newest is not None and newest.stamp_ns >= stamp) or time.monotonic() > deadline:
                 break
-            time.sleep(0.001)
+            time.sleep(0.002)
         if newest is None:
             return
         now = time.time_ns()
@@ -694,6 +710,10 @@ class RuntimeService:
             notifier: an :class:`~oralscan.runtime.sd_notify.Notifier` for readiness/watchdog.
         """
         self._loop = asyncio.get_running_loop()
+        self._switch_interval = sys.getswitchinterval()
+        sys.setswitchinterval(self.cfg.perception.gil_switch_interval_s)
+        self._sched = os.sched_getscheduler(0), os.sched_getparam(0)
+        self.priority_error = set_realtime_priority(self.cfg.control.realtime_priority)
         if self.run_dir is not None:
             self._recorder = Recorder(self.run_dir / "scan.mcap", self.cfg.recording.mcap,
                                       metadata={"namespace": self.cfg.bus.namespace})
@@ -703,8 +723,13 @@ class RuntimeService:
                          threading.Thread(target=self._record_loop, name="recorder", daemon=True)]
         for t in self._threads:
             t.start()
-        self.ticker = Ticker(self._loop, self.dt, self._tick, name="control-ticker")
+        self.ticker = Ticker(self._loop, self.dt, self._tick, name="control-ticker",
+                             priority=self.cfg.control.realtime_priority)
         self.ticker.start()
+        # Everything allocated so far (modules, typestore, policy, kinematics) lives for the whole
+        # run: move it out of the collector's sight, so a full collection — which holds the GIL
+        # and so stalls the control tick — scans only what the run itself allocates.
+        gc.freeze()
         if notifier is not None:
             notifier.ready("serving")
         try:
@@ -760,6 +785,10 @@ class RuntimeService:
         self._fill_summary()
         if self._recorder is not None:
             self._recorder.close()
+        gc.unfreeze()
+        sys.setswitchinterval(self._switch_interval)
+        if self.cfg.control.realtime_priority:
+            os.sched_setscheduler(0, *self._sched)
 
     def _fill_summary(self) -> None:
         s = self.summary

@@ -8,11 +8,18 @@ tick ran (release → callback start) and how long the callback took.
 
 Ticks never queue up: if the loop is still busy with tick k when tick k+1 is due, tick k+1 is
 counted as an overrun and skipped, so a stall never turns into a burst of catch-up commands.
+
+Where a late tick lost its time is measured in two parts: *wake* (the timer thread woke this long
+after the deadline: the OS did not schedule it) and *hand-over* (the loop started the callback
+this long after the timer thread woke: the GIL or the loop thread was busy elsewhere).
+:func:`set_realtime_priority` puts a thread under ``SCHED_FIFO`` so that the OS part vanishes on
+a busy host.
 """
 
 from __future__ import annotations
 
 import asyncio
+import os
 import threading
 import time
 from collections.abc import Callable
@@ -20,7 +27,22 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-__all__ = ["Ticker", "TickStats", "percentile_summary"]
+__all__ = ["Ticker", "TickStats", "percentile_summary", "set_realtime_priority"]
+
+
+def set_realtime_priority(priority: int) -> str | None:
+    """Run the *calling thread* under ``SCHED_FIFO`` at ``priority`` (1–99; 0 leaves it alone).
+
+    Returns None on success (or for 0), else why it could not (no CAP_SYS_NICE / rtprio limit,
+    not Linux); the caller decides whether that matters.
+    """
+    if priority == 0:
+        return None
+    try:  # on Linux pid 0 is the calling thread
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(int(priority)))
+    except (OSError, AttributeError) as exc:
+        return f"SCHED_FIFO priority {priority} refused: {exc}"
+    return None
 
 
 def percentile_summary(values_s: list[float] | np.ndarray) -> dict[str, float]:
@@ -37,23 +59,27 @@ def percentile_summary(values_s: list[float] | np.ndarray) -> dict[str, float]:
 class TickStats:
     """Per-tick timing of one periodic loop.
 
-    lateness_s: callback start − scheduled deadline, s. duration_s: callback run time, s.
+    lateness_s: callback start − scheduled deadline, s. wake_s: timer-thread wake-up −
+    deadline, s (the OS's share of the lateness). duration_s: callback run time, s.
     overruns: ticks skipped because the previous one was still running.
     """
 
     period_s: float
     lateness_s: list[float] = field(default_factory=list)
+    wake_s: list[float] = field(default_factory=list)
     duration_s: list[float] = field(default_factory=list)
     overruns: int = 0
     max_samples: int = 200_000
 
-    def add(self, lateness: float, duration: float) -> None:
+    def add(self, lateness: float, duration: float, wake: float = 0.0) -> None:
         if len(self.lateness_s) < self.max_samples:
             self.lateness_s.append(lateness)
             self.duration_s.append(duration)
+            self.wake_s.append(wake)
 
     def summary(self) -> dict[str, object]:
-        """Lateness and duration percentiles (ms), overruns and ticks later than 2 ms."""
+        """Lateness (total and its wake-up part), duration percentiles (ms), overruns, ticks later
+        than 2 ms, and the period between successive tick starts (jitter around period_ms)."""
         late = np.asarray(self.lateness_s)
         return {
             "period_ms": self.period_s * 1e3,
@@ -61,7 +87,9 @@ class TickStats:
             "overruns": self.overruns,
             "late_over_2ms": int(np.sum(late > 2e-3)) if late.size else 0,
             "lateness": percentile_summary(self.lateness_s),
+            "wake": percentile_summary(self.wake_s),
             "duration": percentile_summary(self.duration_s),
+            "jitter": percentile_summary(np.abs(np.diff(late)) if late.size > 1 else []),
         }
 
 
@@ -73,10 +101,12 @@ class Ticker:
         period_s: tick period, s (0.01 for the 100 Hz control loop).
         callback: a plain (non-async) function; it must return quickly.
         name: thread name, for debugging.
+        priority: SCHED_FIFO priority of the timer thread (0: normal scheduling); if the OS
+            refuses, the reason is kept in :attr:`priority_error` and the ticker runs normally.
     """
 
     def __init__(self, loop: asyncio.AbstractEventLoop, period_s: float,
-                 callback: Callable[[int], None], name: str = "ticker") -> None:
+                 callback: Callable[[int], None], name: str = "ticker", priority: int = 0) -> None:
         if not period_s > 0:
             raise ValueError(f"period_s must be > 0, got {period_s!r}")
         self._loop = loop
@@ -85,6 +115,8 @@ class Ticker:
         self._stop = threading.Event()
         self._busy = threading.Event()
         self.stats = TickStats(period_s)
+        self._priority = int(priority)
+        self.priority_error: str | None = None
         self._thread = threading.Thread(target=self._run, name=name, daemon=True)
 
     def start(self) -> None:
@@ -96,6 +128,7 @@ class Ticker:
             self._thread.join(timeout=1.0)
 
     def _run(self) -> None:
+        self.priority_error = set_realtime_priority(self._priority)
         next_ns = time.monotonic_ns() + self._period_ns
         while not self._stop.is_set():
             delay = (next_ns - time.monotonic_ns()) / 1e9
@@ -108,7 +141,7 @@ class Ticker:
             else:
                 self._busy.set()
                 try:
-                    self._loop.call_soon_threadsafe(self._fire, next_ns)
+                    self._loop.call_soon_threadsafe(self._fire, next_ns, time.monotonic_ns())
                 except RuntimeError:  # loop closed while we slept
                     break
             next_ns += self._period_ns
@@ -118,11 +151,11 @@ class Ticker:
                 self.stats.overruns += int(missed)
                 next_ns += int(missed) * self._period_ns
 
-    def _fire(self, deadline_ns: int) -> None:
+    def _fire(self, deadline_ns: int, woke_ns: int) -> None:
         start = time.monotonic_ns()
         try:
             self._callback(deadline_ns)
         finally:
             end = time.monotonic_ns()
-            self.stats.add((start - deadline_ns) / 1e9, (end - start) / 1e9)
+            self.stats.add((start - deadline_ns) / 1e9, (end - start) / 1e9, (woke_ns - deadline_ns) / 1e9)
             self._busy.clear()

@@ -25,10 +25,12 @@ One episode (:meth:`LockstepRollout.run`):
 
 The arm (``mujoco = false``, the default) is **kinematic**: a new target is solved by DLS IK
 (:meth:`Kinematics.solve_ik`, from the current joints, joint limits respected, ``ik_max_iters``
-iterations); whether or not IK converged, the arm moves to the last iterate — as far as IK gets
-— along a straight joint-space line at ``speed_fraction`` of the FR3 velocity limits (dq is
-that constant rate while moving and 0 after arrival). An unreachable target is therefore never
-"reached", and the gate opens after ``max_wait`` as on the robot. ``mujoco = true`` tracks the
+iterations) and the arm moves to the solution along a straight joint-space line at
+``speed_fraction`` of the FR3 velocity limits (dq is that constant rate while moving and 0 after
+arrival). When IK does not converge (an unreachable target, e.g. at a joint limit) the arm moves
+as far as IK gets: to IK's last iterate if that is closer to the target than the current pose
+(position over 0.01 m plus rotation over 0.04 rad), otherwise it stays. An unreachable target is
+never "reached", so the gate opens after ``max_wait`` as on the robot. ``mujoco = true`` tracks the
 same joint-space line with the MuJoCo world's joint PD (1 kHz physics, gravity compensated) and
 records robot–jaw contacts; it is several times slower.
 
@@ -57,7 +59,7 @@ import numpy as np
 from oralscan.drivers.config import ConfigError, param
 from oralscan.drivers.fr3 import limits as fr3
 from oralscan.runtime.kinematics import Kinematics
-from oralscan.runtime.observation import DepthFrame
+from oralscan.runtime.observation import OBS_SPEC, DepthFrame
 from oralscan.runtime.policy import Policy
 from oralscan.runtime.pose_history import JointHistoryConfig, JointStateHistory
 from oralscan.runtime.session import DecisionGate, GateConfig, ScanSession, SessionConfig, StepRecord
@@ -135,6 +137,11 @@ def _rpy(rpy) -> np.ndarray:
     return Rz @ Ry @ Rx
 
 
+def _scaled_error(err: np.ndarray) -> float:
+    """Pose error (position m, rotation rad) in units of one action step (0.01 m, 0.04 rad)."""
+    return float(err[0] / OBS_SPEC.action_scale[0] + err[1] / OBS_SPEC.action_scale[3])
+
+
 def T_world_jaw_for(jaw: JawModel, cfg: RolloutConfig) -> np.ndarray:
     """(4, 4) the jaw's placement: rotated by ``jaw_rpy``, dental centre on the workspace centre."""
     T = np.eye(4)
@@ -184,12 +191,16 @@ class KinematicArm:
     def command(self, T_world_target: np.ndarray) -> bool:
         """Solve IK for a TCP target (4, 4) in world and start moving; returns IK's ok flag."""
         a = self.cfg
-        res = self.kinematics.solve_ik(self._q, self.T_base_world @ T_world_target, tol_pos=a.ik_tol_pos,
+        T_base_target = self.T_base_world @ T_world_target
+        res = self.kinematics.solve_ik(self._q, T_base_target, tol_pos=a.ik_tol_pos,
                                        tol_rot=a.ik_tol_rot, max_iters=a.ik_max_iters)
+        goal = np.asarray(res.q, dtype=np.float64)
         if not res.ok:
             self.ik_failures += 1
+            if _scaled_error(res.err) >= _scaled_error(self.kinematics.pose_error(self._q, T_base_target)):
+                goal = self._q.copy()       # IK got no closer than where the arm is: stay
         self._from = self._q.copy()
-        self._goal = np.asarray(res.q, dtype=np.float64)
+        self._goal = goal
         self._elapsed = 0.0
         self._duration = float(np.max(np.abs(self._goal - self._from) / self._rate))
         return bool(res.ok)
@@ -368,16 +379,17 @@ class LockstepRollout:
         raise RolloutError(f"jaw {jaw.id}: no start roll in {cfg.start_yaws_deg} deg is IK-reachable from q_seed "
                            f"{cfg.q_seed} at TCP {p.round(4).tolist()} m")
 
-    def run(self, policy: Policy, policy_name: str | None = None,
-            observer: RolloutObserver | None = None) -> EpisodeResult:
-        """One episode with ``policy`` from the start pose (module docstring)."""
+    def run(self, policy: Policy, policy_name: str | None = None, observer: RolloutObserver | None = None,
+            seed: int | None = None) -> EpisodeResult:
+        """One episode with ``policy`` from the start pose (module docstring); ``seed``
+        overrides ``cfg.seed`` (the scanner noise)."""
         cfg = self.cfg
         wall0 = time.perf_counter()
         kin, arm = self.kinematics, self.arm
         session = ScanSession(policy, kin, cfg.session, self.T_world_base)
         gate = DecisionGate(cfg.gate)
         history = JointStateHistory(JointHistoryConfig(max_gap=max(0.05, 2.0 * cfg.tick)))
-        rng = np.random.default_rng(cfg.seed)
+        rng = np.random.default_rng(cfg.seed if seed is None else int(seed))
         self.tracker.reset()
         hist: list[tuple[float, float, float]] = []
         fed = [0]

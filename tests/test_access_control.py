@@ -146,8 +146,8 @@ def _runtime_commands_arrive(pub, bench):
 
 def _forge(session, name, *, operator_rights=False):
     """Everything a stranger would try: joint commands (valid and garbage), a fake liveliness
-    token of the arm driver and — unless the session holds them (``operator_rights``) — an e-stop
-    and scan / reset queries. Returns the token (keep it referenced)."""
+    token of the arm driver and — unless the session holds them (``operator_rights``) — an
+    e-stop and scan / reset queries. Returns the token (keep it referenced)."""
     pub = bus.Publisher(session, KEYS.joint_command, p.JOINT_STATE)
     estop = None if operator_rights else bus.Publisher(session, KEYS.estop, p.ESTOP)
     token = bus.declare_alive(session, KEYS, "arm_driver")
@@ -191,7 +191,8 @@ def test_acl_denies_by_default_and_grants_commands_to_the_runtime_only():
     assert {r for r in roles if _allowed(acl, r, "ingress", "put", KEYS.estop)} == {"operator"}
     for key in (KEYS.scan_start, KEYS.scan_stop, KEYS.reset):
         assert {r for r in roles if _allowed(acl, r, "ingress", "query", key)} == {"operator"}
-        assert {r for r in roles if _allowed(acl, r, "ingress", "declare_queryable", key)} == {"runtime"}
+        servers = {r for r in roles if _allowed(acl, r, "ingress", "declare_queryable", key)}
+        assert servers == {"runtime"}
     assert {r for r in roles if _allowed(acl, r, "egress", "put", KEYS.joint_command)} == {
         "arm_driver", "twin", "operator", "monitor"}
     # Nothing grants anything outside the namespace, and every grant names a real key.
@@ -213,7 +214,8 @@ def test_acl_is_accepted_by_zenoh_and_subjects_follow_the_identity_kind():
         assert json.loads(config.get_json("access_control"))["default_permission"] == "deny"
     empty = access_control(AccessControlConfig(runtime=(), arm_driver=(), scanner_driver=(),
                                                operator=()))
-    assert empty["subjects"] == [] and empty["rules"] == [] and empty["default_permission"] == "deny"
+    assert empty["subjects"] == [] and empty["rules"] == []
+    assert empty["default_permission"] == "deny"
 
 
 @pytest.mark.parametrize("bad, match", [
@@ -235,7 +237,10 @@ def test_node_security_validation_and_file_checks(tmp_path):
     with pytest.raises(ValueError, match="needs transport = 'tls'"):
         NodeSecurity(identity="certificate", transport="tcp", certificate="c", private_key="k")
     with pytest.raises(ValueError, match="root_ca_certificate"):
-        NodeSecurity(identity="certificate", certificate="c", private_key="k")
+        NodeSecurity(identity="certificate", root_ca_certificate="", certificate="c",
+                     private_key="k")
+    with pytest.raises(ValueError, match="together"):
+        NodeSecurity(identity="none", transport="tcp", certificate="c", private_key="")
     with pytest.raises(ValueError, match="password_file"):
         NodeSecurity(identity="password", transport="tcp", user="runtime")
     (tmp_path / "ca.pem").write_text("x")
@@ -262,7 +267,8 @@ def test_node_security_validation_and_file_checks(tmp_path):
     pw.write_text("\n")
     pw.chmod(0o600)
     with pytest.raises(ConfigError, match="empty"):
-        NodeSecurity(identity="password", transport="tcp", user="u", password_file=str(pw)).config_entries()
+        NodeSecurity(identity="password", transport="tcp", user="u",
+                     password_file=str(pw)).config_entries()
 
 
 def test_router_config_file_loads_in_zenoh(tmp_path, pki):
@@ -306,7 +312,7 @@ def test_mtls_only_the_runtime_commands_the_arm_and_only_operators_scan_or_estop
 
         # Not even a connection: a certificate from another CA, no client certificate, plain TCP.
         assert _cannot_connect(ep, _cert_node(pki, "rogue_runtime", "rogue_ca"))
-        no_cert = NodeSecurity(identity="none", transport="tls",
+        no_cert = NodeSecurity(identity="none", transport="tls", certificate="", private_key="",
                                root_ca_certificate=str(pki / "ca.pem"))
         assert _cannot_connect(ep, no_cert)
         assert _cannot_connect(bus.endpoint(port))
@@ -350,8 +356,12 @@ def test_mtls_only_the_runtime_commands_the_arm_and_only_operators_scan_or_estop
             s.close()
 
 
-def test_user_password_router_refuses_strangers(tmp_path):
-    port = 7483
+@pytest.mark.parametrize("transport, port", [("tcp", 7483), ("tls", 7485)])
+def test_user_password_router_refuses_strangers(tmp_path, request, transport, port):
+    tls = {}
+    if transport == "tls":  # server-authenticated TLS, identity by password
+        pki = request.getfixturevalue("pki")
+        tls = dict(root_ca_certificate=str(pki / "ca.pem"))
     dictionary = tmp_path / "users.txt"
     dictionary.write_text("runtime:rt-secret\narm_driver:drv-secret\nguest:guest-secret\n")
     dictionary.chmod(0o600)
@@ -360,17 +370,24 @@ def test_user_password_router_refuses_strangers(tmp_path):
         pw = tmp_path / f"{user}-{password}.pw"
         pw.write_text(password + "\n")
         pw.chmod(0o600)
-        return NodeSecurity(identity="password", transport="tcp", user=user, password_file=str(pw))
+        return NodeSecurity(identity="password", transport=transport, certificate="",
+                            private_key="", user=user, password_file=str(pw), **tls)
 
-    router_node = NodeSecurity(identity="password", transport="tcp",
-                               dictionary_file=str(dictionary))
+    router_files = {}
+    if transport == "tls":
+        router_files = dict(certificate=str(pki / "router.pem"),
+                            private_key=str(pki / "router.key"))
+    router_node = NodeSecurity(identity="password", transport=transport,
+                               dictionary_file=str(dictionary),
+                               **{"certificate": "", "private_key": "", **tls, **router_files})
     access = AccessControlConfig(namespace=KEYS.namespace, identity="password")
-    router = bus.open_session(listen=[bus.endpoint(port)], mode="router",
+    ep = tls_endpoint(port) if transport == "tls" else bus.endpoint(port)
+    router = bus.open_session(listen=[ep], mode="router",
                               security=RouterSecurity(router_node, access))
     sessions = [router]
     try:
-        ep = bus.endpoint(port)
-        assert _cannot_connect(ep)  # no credentials
+        assert _cannot_connect(ep, NodeSecurity(identity="none", transport=transport,
+                                                certificate="", private_key="", **tls))
         assert _cannot_connect(ep, node("runtime", "guessed"))  # wrong password
         for user, pw in (("arm_driver", "drv-secret"), ("runtime", "rt-secret"),
                          ("guest", "guest-secret")):

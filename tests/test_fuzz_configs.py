@@ -185,21 +185,27 @@ def _known_leak(exc: Exception, tree) -> bool:
 
 
 NASTY = st.one_of(
-    st.sampled_from([HUGE, -HUGE, math.nan, -math.nan, math.inf, -math.inf, 1e308, -1e308, 1.7976931348623157e308,
-                     5e-324, -0.0, 0.0, -1, 0, 1, 2**31, 2**63, -2**63 - 1, 10**30, True, False,
-                     "", "nan", "inf", "1.0", " ", "\u00e9\u4e2d", [], [math.nan], [[]], {}, {"x": 1},
-                     None, (), (1, 2, 3)]),
+    st.sampled_from([HUGE, -HUGE, math.nan, -math.nan, math.inf, -math.inf, 1e308, -1e308,
+                     1.7976931348623157e308, 5e-324, -0.0, 0.0, -1, 0, 1, 2**31, 2**63,
+                     -2**63 - 1, 10**30, True, False,
+                     "", "nan", "inf", "1.0", " ", "\u00e9\u4e2d", [], [math.nan], [[]], {},
+                     {"x": 1}, None, (), (1, 2, 3)]),
     st.floats(), st.integers(), st.text(max_size=16),
     st.lists(st.one_of(st.floats(), st.integers(), st.text(max_size=4)), max_size=6),
     st.dictionaries(st.text(max_size=6), st.integers(), max_size=2)).map(copy.deepcopy)
 """Wrong types, non-finite and huge numbers, empty and nested containers (fresh copies)."""
 
 
+def _items(tree):
+    if isinstance(tree, dict):
+        return list(tree.items())
+    return list(enumerate(tree)) if isinstance(tree, list) else []
+
+
 def _leaves(tree, path=()):
     """Paths of every value in a nested dict / list tree (tables and arrays included)."""
     out = []
-    items = tree.items() if isinstance(tree, dict) else enumerate(tree) if isinstance(tree, list) else ()
-    for k, v in items:
+    for k, v in _items(tree):
         out.append(path + (k,))
         out += _leaves(v, path + (k,))
     return out
@@ -207,8 +213,7 @@ def _leaves(tree, path=()):
 
 def _tables(tree, path=()):
     out = [path] if isinstance(tree, dict) else []
-    items = tree.items() if isinstance(tree, dict) else enumerate(tree) if isinstance(tree, list) else ()
-    for k, v in items:
+    for k, v in _items(tree):
         out += _tables(v, path + (k,))
     return out
 
@@ -307,7 +312,8 @@ def toml_value(value) -> str:
     if isinstance(value, (list, tuple)):
         return "[" + ", ".join(toml_value(v) for v in value) + "]"
     if isinstance(value, dict):
-        return "{" + ", ".join(f"{json.dumps(str(k))} = {toml_value(v)}" for k, v in value.items()) + "}"
+        pairs = (f"{json.dumps(str(k))} = {toml_value(v)}" for k, v in value.items())
+        return "{" + ", ".join(pairs) + "}"
     raise TypeError(f"no TOML literal for {value!r}")
 
 
@@ -483,10 +489,7 @@ def test_calibration_loader_on_mutated_files(profile, scale):
         run()
 
 
-@pytest.mark.xfail(strict=True, raises=OverflowError,
-                   reason="drivers.config._check_number: math.isfinite(int beyond float range) "
-                          "raises OverflowError, which escapes from_dict / load_toml")
-def test_known_leak_huge_integer_in_toml(tmp_path):
+def test_huge_integer_in_toml_is_a_config_error(tmp_path):
     cls = next(c for c in DEFAULTED if c.__name__ == "RecorderConfig")
     path = tmp_path / "recorder.toml"
     path.write_text(f"chunk_size = {HUGE}\n", encoding="utf-8")

@@ -64,8 +64,8 @@ def _valid_messages() -> dict[str, object]:
                         reason="fuzz"),
     }
     for t in p.MESSAGE_TYPES:
-        msgs.setdefault(t, p.make(t, **({"header": p.header(T0, "world")}
-                                        if "header" in p.msg_class(t).__dataclass_fields__ else {})))
+        stamped = "header" in p.msg_class(t).__dataclass_fields__
+        msgs.setdefault(t, p.make(t, **({"header": p.header(T0, "world")} if stamped else {})))
     return msgs
 
 
@@ -158,7 +158,8 @@ def test_decode_random_and_mutated_bytes(typename, profile, scale):
     header = st.sampled_from([b"\x00\x01\x00\x00", b"\x00\x00\x00\x00", b"\x00\x03\x00\x00"])
 
     @profile(60 * scale)
-    @given(st.one_of(st.binary(max_size=256), st.builds(bytes.__add__, header, st.binary(max_size=256)),
+    @given(st.one_of(st.binary(max_size=256),
+                     st.builds(bytes.__add__, header, st.binary(max_size=256)),
                      mutated(PAYLOADS[typename])))
     def run(payload):
         _decode_or_refuse(typename, payload)
@@ -222,7 +223,8 @@ def test_encode_refuses_invalid_fields_and_decodes_what_it_accepts(profile, scal
                 elems = (st.one_of(_NASTY_FLOATS, st.floats(width=32 if sub == "float32" else 64))
                          if sub.startswith("float") else st.integers(0, 1) if sub == "bool" else
                          st.integers(int(np.iinfo(dtype).min), int(np.iinfo(dtype).max)))
-                value = np.array(data.draw(st.lists(elems, max_size=12)), dtype=dtype)
+                with np.errstate(over="ignore"):  # float64 → float32 may round to ±inf
+                    value = np.array(data.draw(st.lists(elems, max_size=12)), dtype=dtype)
         else:
             return  # nested messages are reached through their own fields' types
         setattr(msg, name, value)
@@ -239,24 +241,17 @@ def test_encode_refuses_invalid_fields_and_decodes_what_it_accepts(profile, scal
     run()
 
 
-@pytest.mark.xfail(strict=True, raises=IndexError,
-                   reason="protocol._validate_camera_info indexes k[0], k[4], k[8] without checking "
-                          "that the fixed-size array k holds 9 values")
-def test_known_leak_camera_info_with_short_k_raises_index_error():
+def test_camera_info_with_short_k_is_a_protocol_error():
     msg = _valid_messages()[p.CAMERA_INFO]
     msg.k = np.ones(3)
     with pytest.raises(ProtocolError):
         p.encode(p.CAMERA_INFO, msg)
 
 
-@pytest.mark.xfail(strict=True, raises=(AttributeError, TypeError),
-                   reason="protocol.validate walks fields without checking their types, so a "
-                          "wrong-typed field leaks AttributeError / TypeError instead of "
-                          "ProtocolError")
 @pytest.mark.parametrize("typename, name, value", [
     (p.ESTOP, "header", None), (p.JOINT_STATE, "position", "abc"),
     (p.TF_MESSAGE, "transforms", [1])])
-def test_known_leak_wrong_typed_field(typename, name, value):
+def test_wrong_typed_field_is_a_protocol_error(typename, name, value):
     msg = _valid_messages()[typename]
     setattr(msg, name, value)
     with pytest.raises(ProtocolError):

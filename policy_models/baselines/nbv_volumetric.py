@@ -77,6 +77,20 @@ def observable_unknown(states: np.ndarray) -> np.ndarray:
     return near & (states == UNKNOWN)
 
 
+def _ball_voxels(ws: WorkspaceConfig, mask: np.ndarray, centre: np.ndarray, radius: float) -> np.ndarray:
+    """(n, 3) m world centres of the voxels of ``mask`` (nx, ny, nz) bool whose centres lie
+    within ``radius`` of ``centre`` (3,) m; only the enclosing sub-box is searched."""
+    lo = np.floor((centre - radius - ws.grid_origin) / ws.voxel_size).astype(int)
+    hi = np.floor((centre + radius - ws.grid_origin) / ws.voxel_size).astype(int) + 1
+    lo, hi = np.maximum(lo, 0), np.minimum(hi, mask.shape)
+    if np.any(hi <= lo):
+        return np.zeros((0, 3))
+    ijk = np.argwhere(mask[lo[0]:hi[0], lo[1]:hi[1], lo[2]:hi[2]]) + lo
+    pts = voxel_centres(ws, ijk)
+    d = pts - centre
+    return pts[np.einsum("ij,ij->i", d, d) <= radius * radius]
+
+
 class VolumetricNBVPolicy(Policy):
     """The volumetric information-gain NBV planner (module docstring).
 
@@ -116,16 +130,15 @@ class VolumetricNBVPolicy(Policy):
     def local_target(self, states: np.ndarray, p_tcp: np.ndarray) -> np.ndarray | None:
         """(3,) m world local target (module docstring, step 2), None when nothing is unknown."""
         ws = self.workspace
-        obs = np.argwhere(observable_unknown(states))
-        if len(obs) == 0:
-            obs = np.argwhere(states == UNKNOWN)
-            if len(obs) == 0:
+        obs = observable_unknown(states)
+        pts = _ball_voxels(ws, obs, p_tcp, self.cfg.local_radius)
+        if len(pts) == 0:
+            everywhere = np.argwhere(obs) if obs.any() else np.argwhere(states == UNKNOWN)
+            if len(everywhere) == 0:
                 return None
-        pts = voxel_centres(ws, obs)
-        near = np.einsum("ij,ij->i", pts - p_tcp, pts - p_tcp) <= self.cfg.local_radius ** 2
-        target = pts[near].mean(axis=0) if np.any(near) else pts.mean(axis=0)
+            pts = voxel_centres(ws, everywhere)
         fc = self.cfg.filter
-        return ws.centre_array + np.clip(target - ws.centre_array, fc.support_lo, fc.support_hi)
+        return ws.centre_array + np.clip(pts.mean(axis=0) - ws.centre_array, fc.support_lo, fc.support_hi)
 
     def candidates(self, target: np.ndarray, x_hint: np.ndarray) -> np.ndarray:
         """(n_candidates, 4, 4) T_world_tcp views of ``target`` (3,) m on the fixed grid."""
@@ -141,9 +154,7 @@ class VolumetricNBVPolicy(Policy):
             self.no_candidate_steps += 1
             return np.zeros(6)
         views = self.candidates(target, T_now[:3, 0])
-        unknown = np.argwhere(states == UNKNOWN)
-        pts = voxel_centres(self.workspace, unknown)
-        pts = pts[np.einsum("ij,ij->i", pts - target, pts - target) <= self.cfg.score_radius ** 2]
+        pts = _ball_voxels(self.workspace, states == UNKNOWN, target, self.cfg.score_radius)
         if len(pts) > self.cfg.max_score_voxels:
             pts = pts[::int(math.ceil(len(pts) / self.cfg.max_score_voxels))]
         scores = self.filter.in_frustum(views, pts).sum(axis=1).astype(np.float64)

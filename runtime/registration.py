@@ -1,0 +1,341 @@
+"""Online pose correction: register each depth frame to the growing model.
+
+The kinematic scanner pose (joint history → FK with the hand-eye, :mod:`.pose_history`) carries
+the hand-eye calibration residual, encoder offsets, arm deflection and stamp latency. Real
+intraoral scanners stitch frames by registration; :class:`PoseCorrector` does the same on top of
+the kinematic pose:
+
+1. **prediction**: ``T_pred = T_corr ⊙ T_kin``, the kinematic pose with the current filtered
+   offset ``T_corr`` applied (identity until a frame is accepted). ``frame = "camera"`` applies
+   the offset on the scanner side (``T_kin · T_corr``: a constant hand-eye error is a constant
+   offset there), ``frame = "world"`` on the world side (``T_corr · T_kin``: a base or table
+   offset is constant there);
+2. **gate**: registration starts once the model (the memory's accumulated cloud, 0.25 mm cells)
+   holds ``min_model_points`` points inside the predicted frame's box;
+3. **ICP**: the frame's points (scanner frame, voxel-downsampled to ``source_voxel``) are
+   registered to the model crop around them (the model points inside the frame points' box in
+   the predicted scanner frame, grown by ``crop_margin``; downsampled to ``target_voxel``, normals from ``normal_knn`` neighbours
+   within ``normal_radius``) by open3d point-to-plane ICP seeded with ``T_pred``, coarse to fine
+   over ``max_correspondence`` distances;
+4. **acceptance**: fitness (fraction of frame points with a model point within the final
+   correspondence distance) ≥ ``min_fitness``, inlier RMSE ≤ ``max_inlier_rmse``, the geometry
+   constrains all six degrees of freedom (smallest eigenvalue of the normalised point-to-plane
+   information matrix ≥ ``min_constraint``: a flat or cylindrical patch lets ICP slide), the
+   step from the prediction ≤ (``max_step_translation``, ``max_step_rotation``) and the total
+   offset ≤ (``max_translation``, ``max_rotation``);
+5. **filter**: an accepted frame moves the offset toward its measurement by ``gain`` on SE(3)
+   (``T_corr ← T_corr · Exp(gain · Log(T_corr⁻¹ · T_meas))``); the frame is integrated with the
+   updated offset applied. A rejected frame is counted by reason
+   (:attr:`PoseCorrector.rejected`) and integrated with the prediction (the last accepted
+   offset; the plain kinematic pose before any acceptance).
+
+Disabled (``enabled = false``, the default) :meth:`PoseCorrector.correct` returns the kinematic
+pose unchanged and costs nothing, so a runtime without the switch behaves exactly as before.
+
+Cost: the model is never processed whole. Each frame selects the model points inside its
+predicted bounding box (one vectorised comparison over the cloud), downsamples that crop and
+estimates normals there only, so the work per frame is bounded by the field of view, not by the
+size of the scan; no normal cache is needed (``benchmarks/bench_registration.py``).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections import Counter
+from dataclasses import dataclass
+
+import numpy as np
+import open3d as o3d
+
+from oralscan.drivers.config import ConfigError, param
+from oralscan.drivers.transforms import invert_pose, rotation_angle, so3_exp, so3_log
+from oralscan.runtime.observation import DEPTH_MAX, DEPTH_MIN, check_depth, check_intrinsics
+
+__all__ = ["RegistrationConfig", "RegistrationReport", "PoseCorrector", "depth_points",
+           "REJECT_REASONS"]
+
+REJECT_REASONS = ("no_model", "few_points", "no_overlap", "low_fitness", "high_rmse", "degenerate",
+                  "step_too_large", "correction_too_large")
+"""Why a frame's registration can be rejected (keys of :attr:`PoseCorrector.rejected`)."""
+
+
+@dataclass(frozen=True)
+class RegistrationConfig:
+    """Online registration settings (``[registration]``)."""
+
+    enabled: bool = param(False, doc="register frames to the model; false = integrate the kinematic pose as is")
+    frame: str = param("camera", choices=("camera", "world"),
+                       doc="side the offset acts on: camera = T_kin·T_corr (hand-eye), world = T_corr·T_kin")
+    min_model_points: int = param(2000, lo=10, hi=10_000_000,
+                                  doc="model points needed in the frame's crop before registration starts")
+    min_source_points: int = param(200, lo=10, hi=100_000, doc="frame points (after downsampling) needed")
+    source_voxel: float = param(0.0005, lo=1e-5, hi=0.005, unit="m", doc="frame downsampling voxel")
+    target_voxel: float = param(0.0005, lo=1e-5, hi=0.005, unit="m", doc="model-crop downsampling voxel")
+    crop_margin: float = param(0.0015, lo=0.0, hi=0.05, unit="m",
+                               doc="model crop = predicted frame bounding box grown by this")
+    normal_radius: float = param(0.0012, lo=1e-4, hi=0.01, unit="m", doc="model normal estimation radius")
+    normal_knn: int = param(10, lo=3, hi=100, doc="model normal estimation: at most this many neighbours")
+    max_correspondence: tuple[float, ...] = param(
+        (0.0015, 0.0005), lo=1e-5, hi=0.02, unit="m",
+        doc="ICP correspondence distance per stage, coarse to fine (the last one scores fitness)")
+    max_iterations: int = param(10, lo=1, hi=200, doc="ICP iterations per stage")
+    min_fitness: float = param(0.6, lo=0.0, hi=1.0, doc="accept: fraction of frame points matched at the last stage")
+    max_inlier_rmse: float = param(0.00025, lo=1e-6, hi=0.01, unit="m", doc="accept: RMSE of the matched points")
+    min_constraint: float = param(0.003, lo=0.0, hi=1.0,
+                                  doc="accept: smallest eigenvalue of the normalised point-to-plane information")
+    max_step_translation: float = param(0.0015, lo=0.0, hi=0.05, unit="m",
+                                        doc="accept: translation of the ICP result from the prediction")
+    max_step_rotation: float = param(0.035, lo=0.0, hi=1.0, unit="rad",
+                                     doc="accept: rotation of the ICP result from the prediction")
+    max_translation: float = param(0.005, lo=0.0, hi=0.1, unit="m", doc="accept: translation of the total offset")
+    max_rotation: float = param(0.09, lo=0.0, hi=1.0, unit="rad", doc="accept: rotation of the total offset")
+    gain: float = param(1.0, lo=0.0, hi=1.0, lo_open=True,
+                        doc="filter gain: fraction of an accepted frame's innovation taken into the offset")
+    depth_min: float = param(DEPTH_MIN, lo=0.0, hi=0.1, unit="m", doc="nearest depth used for registration")
+    depth_max: float = param(DEPTH_MAX, lo=0.0, hi=0.1, unit="m", doc="farthest depth used for registration")
+
+    def __post_init__(self) -> None:
+        if not self.max_correspondence:
+            raise ConfigError("max_correspondence must list at least one ICP stage")
+        if self.depth_max <= self.depth_min:
+            raise ConfigError(f"depth_max = {self.depth_max} must exceed depth_min = {self.depth_min}")
+
+
+@dataclass(frozen=True)
+class RegistrationReport:
+    """What one :meth:`PoseCorrector.correct` did.
+
+    Attributes:
+        status: "accepted" | "rejected" | "disabled".
+        reason: the rejection reason (one of :data:`REJECT_REASONS`), "" otherwise.
+        fitness: matched fraction of the frame's points (last ICP stage; NaN if ICP did not run).
+        inlier_rmse: m, RMSE of the matched points (NaN if ICP did not run).
+        constraint: smallest eigenvalue of the normalised information matrix (NaN if not run).
+        step_translation, step_rotation: m, rad, ICP result relative to the prediction.
+        offset_translation, offset_rotation: m, rad, the filtered offset after this frame.
+        n_source, n_target: frame and model-crop points used.
+        elapsed_s: wall time of the call, s.
+    """
+
+    status: str
+    reason: str = ""
+    fitness: float = math.nan
+    inlier_rmse: float = math.nan
+    constraint: float = math.nan
+    step_translation: float = math.nan
+    step_rotation: float = math.nan
+    offset_translation: float = 0.0
+    offset_rotation: float = 0.0
+    n_source: int = 0
+    n_target: int = 0
+    elapsed_s: float = 0.0
+
+
+def depth_points(depth: np.ndarray, K: np.ndarray, depth_min: float = DEPTH_MIN,
+                 depth_max: float = DEPTH_MAX) -> np.ndarray:
+    """Back-project the pixels whose depth lies in [depth_min, depth_max] (the memory's valid set).
+
+    Args:
+        depth: (H, W) float32 m z-depth, NaN = no return.
+        K: (3, 3) pinhole intrinsics (skew allowed).
+
+    Returns:
+        (n, 3) float64 m points in the scanner (optical) frame, row-major pixel order.
+    """
+    depth = check_depth(depth, shape=np.shape(depth))
+    K = check_intrinsics(K)
+    v, u = np.nonzero((depth >= depth_min) & (depth <= depth_max))
+    z = depth[v, u].astype(np.float64)
+    y = (v - K[1, 2]) / K[1, 1]
+    x = (u - K[0, 2] - K[0, 1] * y) / K[0, 0]
+    return np.stack([x * z, y * z, z], axis=1)
+
+
+def _se3_log(T: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(rotation vector (3,) rad, translation (3,) m) of a pose (4, 4) (translation kept linear)."""
+    return so3_log(T[:3, :3]), T[:3, 3].copy()
+
+
+def _scaled(T: np.ndarray, g: float) -> np.ndarray:
+    """The pose ``T`` (4, 4) scaled by ``g`` ∈ (0, 1]: rotation angle and translation times g."""
+    if g == 1.0:
+        return T.copy()
+    w, t = _se3_log(T)
+    out = np.eye(4)
+    out[:3, :3] = so3_exp(g * w)
+    out[:3, 3] = g * t
+    return out
+
+
+def _orthonormal(T: np.ndarray) -> np.ndarray:
+    """``T`` (4, 4) with its rotation block projected onto SO(3) (ICP's is only ≈ orthonormal)."""
+    U, _, Vt = np.linalg.svd(T[:3, :3])
+    out = T.copy()
+    out[:3, :3] = U @ Vt
+    return out
+
+
+def _cloud(points: np.ndarray) -> o3d.geometry.PointCloud:
+    return o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.ascontiguousarray(points, dtype=np.float64)))
+
+
+class PoseCorrector:
+    """Registers frames to the accumulated model and keeps the filtered pose offset.
+
+    One per scan session; :meth:`reset` at the start of a scan. Not thread-safe (the perception
+    worker owns it).
+
+    Args:
+        cfg: registration settings.
+    """
+
+    def __init__(self, cfg: RegistrationConfig = RegistrationConfig()) -> None:
+        self.cfg = cfg
+        self._estimation = o3d.pipelines.registration.TransformationEstimationPointToPlane()
+        self._criteria = o3d.pipelines.registration.ICPConvergenceCriteria(
+            relative_fitness=1e-6, relative_rmse=1e-6, max_iteration=cfg.max_iterations)
+        self._search = o3d.geometry.KDTreeSearchParamHybrid(radius=cfg.normal_radius, max_nn=cfg.normal_knn)
+        self.rejected: Counter[str] = Counter()
+        """Rejected frames by reason (:data:`REJECT_REASONS`)."""
+        self.reset()
+
+    def reset(self) -> None:
+        """A new scan: identity offset, counters zeroed."""
+        self.T_corr = np.eye(4)
+        """(4, 4) the filtered offset (camera side or world side, see ``cfg.frame``)."""
+        self.accepted = 0
+        self.rejected.clear()
+        self.last_report: RegistrationReport | None = None
+
+    def apply(self, T_world_camera_kin: np.ndarray) -> np.ndarray:
+        """(4, 4) the kinematic pose with the current offset applied (the prediction)."""
+        T = np.asarray(T_world_camera_kin, dtype=np.float64)
+        return T @ self.T_corr if self.cfg.frame == "camera" else self.T_corr @ T
+
+    def _offset_of(self, T_world_camera: np.ndarray, T_kin: np.ndarray) -> np.ndarray:
+        """The offset that maps ``T_kin`` onto ``T_world_camera`` (both (4, 4))."""
+        if self.cfg.frame == "camera":
+            return invert_pose(T_kin) @ T_world_camera
+        return T_world_camera @ invert_pose(T_kin)
+
+    def correct(self, points_scanner: np.ndarray, T_world_camera_kin: np.ndarray,
+                model_cloud: np.ndarray) -> tuple[np.ndarray, RegistrationReport]:
+        """The pose to integrate this frame with.
+
+        Args:
+            points_scanner: (n, 3) m, the frame's valid points in the scanner frame
+                (:func:`depth_points`).
+            T_world_camera_kin: (4, 4) the kinematic capture pose.
+            model_cloud: (N, 3) m, the accumulated model in world (``TriStateMemory.cloud()``,
+                before this frame is integrated).
+
+        Returns:
+            (T_world_camera (4, 4), :class:`RegistrationReport`). Raises ValueError for a
+            non-finite or misshaped pose or point array.
+        """
+        t0 = time.perf_counter()
+        T_kin = np.asarray(T_world_camera_kin, dtype=np.float64)
+        if T_kin.shape != (4, 4) or not np.all(np.isfinite(T_kin)):
+            raise ValueError(f"T_world_camera_kin must be a finite (4, 4) matrix, got shape {T_kin.shape}")
+        if not self.cfg.enabled:
+            self.last_report = RegistrationReport("disabled", elapsed_s=time.perf_counter() - t0)
+            return T_kin.copy(), self.last_report
+        src = np.asarray(points_scanner, dtype=np.float64)
+        model = np.asarray(model_cloud)
+        for name, a in (("points_scanner", src), ("model_cloud", model)):
+            if a.ndim != 2 or a.shape[1] != 3:
+                raise ValueError(f"{name} must be (n, 3), got shape {a.shape}")
+        if not np.all(np.isfinite(src)):
+            raise ValueError("points_scanner holds non-finite coordinates")
+        T_pred = self.apply(T_kin)
+        T_out, report = self._register(src, T_kin, T_pred, model, t0)
+        self.last_report = report
+        return T_out, report
+
+    def _reject(self, reason: str, T_pred: np.ndarray, t0: float, **info) -> tuple[np.ndarray, RegistrationReport]:
+        self.rejected[reason] += 1
+        ot, orot = self._offset_size()
+        return T_pred, RegistrationReport("rejected", reason, offset_translation=ot, offset_rotation=orot,
+                                          elapsed_s=time.perf_counter() - t0, **info)
+
+    def _offset_size(self) -> tuple[float, float]:
+        return float(np.linalg.norm(self.T_corr[:3, 3])), rotation_angle(self.T_corr[:3, :3])
+
+    def _register(self, src: np.ndarray, T_kin: np.ndarray, T_pred: np.ndarray, model: np.ndarray,
+                  t0: float) -> tuple[np.ndarray, RegistrationReport]:
+        c = self.cfg
+        if len(model) < c.min_model_points:
+            return self._reject("no_model", T_pred, t0)
+        source = _cloud(src).voxel_down_sample(c.source_voxel)
+        n_src = len(source.points)
+        if n_src < c.min_source_points:
+            return self._reject("few_points", T_pred, t0, n_source=n_src)
+        crop = self._crop(model, src, T_pred)
+        if len(crop) < c.min_model_points:
+            return self._reject("no_overlap", T_pred, t0, n_source=n_src, n_target=len(crop))
+        target = _cloud(crop).voxel_down_sample(c.target_voxel)
+        target.estimate_normals(self._search)
+        n_tgt = len(target.points)
+        reg = o3d.pipelines.registration
+        T = T_pred
+        result = None
+        for dist in c.max_correspondence:
+            result = reg.registration_icp(source, target, dist, T, self._estimation, self._criteria)
+            T = np.asarray(result.transformation)
+        info = dict(n_source=n_src, n_target=n_tgt, fitness=float(result.fitness),
+                    inlier_rmse=float(result.inlier_rmse))
+        if result.fitness < c.min_fitness:
+            return self._reject("low_fitness", T_pred, t0, **info)
+        if result.inlier_rmse > c.max_inlier_rmse:
+            return self._reject("high_rmse", T_pred, t0, **info)
+        info["constraint"] = self._constraint(source, target, T, np.asarray(result.correspondence_set))
+        if info["constraint"] < c.min_constraint:
+            return self._reject("degenerate", T_pred, t0, **info)
+        step = invert_pose(T_pred) @ T
+        info["step_translation"] = float(np.linalg.norm(step[:3, 3]))
+        info["step_rotation"] = rotation_angle(step[:3, :3])
+        if info["step_translation"] > c.max_step_translation or info["step_rotation"] > c.max_step_rotation:
+            return self._reject("step_too_large", T_pred, t0, **info)
+        measured = self._offset_of(T, T_kin)
+        if (np.linalg.norm(measured[:3, 3]) > c.max_translation
+                or rotation_angle(measured[:3, :3]) > c.max_rotation):
+            return self._reject("correction_too_large", T_pred, t0, **info)
+        self.T_corr = _orthonormal(self.T_corr @ _scaled(invert_pose(self.T_corr) @ measured, c.gain))
+        self.accepted += 1
+        ot, orot = self._offset_size()
+        return self.apply(T_kin), RegistrationReport("accepted", offset_translation=ot, offset_rotation=orot,
+                                                     elapsed_s=time.perf_counter() - t0, **info)
+
+    def _crop(self, model: np.ndarray, src: np.ndarray, T_pred: np.ndarray) -> np.ndarray:
+        """(m, 3) float64 m: the model points inside the frame's box in the predicted scanner
+        frame, grown by ``crop_margin`` (first a world-axis box around it, then the tight one)."""
+        m = self.cfg.crop_margin
+        lo_s = src.min(axis=0) - m
+        hi_s = src.max(axis=0) + m
+        corners = np.array([[x, y, z] for x in (lo_s[0], hi_s[0]) for y in (lo_s[1], hi_s[1])
+                            for z in (lo_s[2], hi_s[2])])
+        cw = corners @ T_pred[:3, :3].T + T_pred[:3, 3]
+        lo_w, hi_w = cw.min(axis=0).astype(model.dtype), cw.max(axis=0).astype(model.dtype)
+        coarse = model[np.all((model >= lo_w) & (model <= hi_w), axis=1)].astype(np.float64)
+        local = (coarse - T_pred[:3, 3]) @ T_pred[:3, :3]
+        return coarse[np.all((local >= lo_s) & (local <= hi_s), axis=1)]
+
+    @staticmethod
+    def _constraint(source: o3d.geometry.PointCloud, target: o3d.geometry.PointCloud, T: np.ndarray,
+                    pairs: np.ndarray) -> float:
+        """Smallest eigenvalue of the point-to-plane information matrix, normalised.
+
+        Rows ``[((p − c) × n) / L, n]`` for each matched pair (p the frame point in world, n the
+        model normal, c the matched points' centroid, L their RMS radius about it), averaged:
+        translation and rotation blocks are then dimensionless and a direction the geometry
+        cannot fix has eigenvalue ≈ 0 (a plane: three of them).
+        """
+        if len(pairs) < 6:
+            return 0.0
+        p = np.asarray(source.points)[pairs[:, 0]] @ T[:3, :3].T + T[:3, 3]
+        n = np.asarray(target.normals)[pairs[:, 1]]
+        d = p - p.mean(axis=0)
+        L = max(float(np.sqrt(np.mean(np.einsum("ij,ij->i", d, d)))), 1e-9)
+        J = np.hstack([np.cross(d, n) / L, n])
+        return float(np.linalg.eigvalsh(J.T @ J / len(J))[0])

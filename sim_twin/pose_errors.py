@@ -1,0 +1,352 @@
+"""Pose-error injection for the twin: what the runtime believes vs. where the scanner really is.
+
+The scanner always renders from the **true** pose (nominal FK of the arm's joints). The errors
+act on the pose the runtime **integrates** the frame with, in this order:
+
+    q_b     = q(t_capture + stamp_offset) + joint_bias          (joint history lookup)
+    T_b     = T_world_base · FK_b(q_b)                           (FK_b: hand-eye error)
+    T_b     = [Exp(ω_d · τ) R_b | p_b + v_d · τ]                 (drift, τ = time since scan start)
+    T_b     = T_b · [Exp(n_ω) | n_t],  n ~ N(0, σ²) per frame    (jitter, scanner frame)
+
+- **hand-eye error**: the runtime's mount is ``T_flange_scanner_true · [Exp(handeye_rotation) |
+  handeye_translation]`` (scanner side);
+- **joint-encoder bias**: a constant offset added to every joint reading;
+- **time offset**: the frame is paired with the joint state ``stamp_offset`` from its capture
+  (≤ 0: the joint states the runtime pairs it with are that much older, as when the frame stamp
+  lags the joint clock; the lockstep frame is stamped at the newest joint state, so a positive
+  offset would have no joint state to bracket it);
+- **slow drift**: translation at ``drift_translation_rate`` (world axes) and rotation at
+  ``drift_rotation_rate`` (world axes, about the scanner's optical centre) since the scan started
+  (thermal growth, base creep);
+- **per-frame jitter**: independent Gaussian translation and rotation in the scanner frame
+  (vibration, timing noise).
+
+Control and proprioception stay on the nominal model: the policy, the IK and the decision gate
+see the true joints, so every error condition executes the same path and renders the same frames
+(same scanner-noise seed) and the difference between conditions is the integration pose alone.
+
+:class:`PerturbedScanSession` is a :class:`~oralscan.runtime.session.ScanSession` whose capture
+pose goes through the errors and then, when a
+:class:`~oralscan.runtime.registration.PoseCorrector` is given, through the online correction
+(the hook ``ScanSession.step`` itself will gain, see ``docs/registration.md``). It replaces the
+session's capture-pose resolver. :class:`PerturbedRollout` runs lockstep episodes with it.
+
+Training: :class:`PoseErrorRandomization` (off by default) and :func:`sample_pose_errors` draw
+one :class:`PoseErrorConfig` per episode from ranges, so a policy can see realistic memories.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from oralscan.drivers.config import param
+from oralscan.drivers.transforms import make_pose, so3_exp
+from oralscan.runtime.kinematics import Kinematics
+from oralscan.runtime.observation import DepthFrame
+from oralscan.runtime.policy import Policy
+from oralscan.runtime.pose_history import (CapturedPose, CapturePoseResolver, DropCounter, JointHistoryConfig,
+                                           JointStateHistory, StampError)
+from oralscan.runtime.registration import PoseCorrector, RegistrationReport, depth_points
+from oralscan.runtime.session import DecisionGate, ScanSession, SessionConfig, StepRecord
+from oralscan.sim_twin.metrics import episode_metrics, is_success, lower_tail_quantile
+from oralscan.sim_twin.rollout import EpisodeResult, LockstepRollout, RolloutError
+
+__all__ = ["PoseErrorConfig", "PoseErrorRandomization", "sample_pose_errors", "PoseErrorModel",
+           "PoseLog", "PerturbedScanSession", "PerturbedRollout", "PerturbedEpisode"]
+
+_V3 = tuple[float, float, float]
+
+
+@dataclass(frozen=True)
+class PoseErrorConfig:
+    """The errors of one episode (all zero: perfect poses)."""
+
+    handeye_translation: _V3 = param((0.0, 0.0, 0.0), lo=-0.01, hi=0.01, unit="m",
+                                     doc="hand-eye translation error, scanner frame")
+    handeye_rotation: _V3 = param((0.0, 0.0, 0.0), lo=-0.2, hi=0.2, unit="rad",
+                                  doc="hand-eye rotation error (rotation vector), scanner frame")
+    joint_bias: tuple[float, float, float, float, float, float, float] = param(
+        (0.0,) * 7, lo=-0.05, hi=0.05, unit="rad", doc="offset added to every joint reading")
+    stamp_offset: float = param(0.0, lo=-0.2, hi=0.0, unit="s",
+                                doc="the frame is paired with the joint state this far from its capture (<= 0)")
+    drift_translation_rate: _V3 = param((0.0, 0.0, 0.0), lo=-0.001, hi=0.001, unit="m/s",
+                                        doc="drift of the believed scanner position, world axes")
+    drift_rotation_rate: _V3 = param((0.0, 0.0, 0.0), lo=-0.01, hi=0.01, unit="rad/s",
+                                     doc="drift of the believed scanner orientation, world axes")
+    jitter_translation_sd: float = param(0.0, lo=0.0, hi=0.005, unit="m", doc="per-frame translation jitter sd, per axis")
+    jitter_rotation_sd: float = param(0.0, lo=0.0, hi=0.1, unit="rad", doc="per-frame rotation jitter sd, per axis")
+
+    @property
+    def is_zero(self) -> bool:
+        """True when every error is zero (perfect poses)."""
+        return (not any(self.handeye_translation) and not any(self.handeye_rotation) and not any(self.joint_bias)
+                and self.stamp_offset == 0.0 and not any(self.drift_translation_rate)
+                and not any(self.drift_rotation_rate) and self.jitter_translation_sd == 0.0
+                and self.jitter_rotation_sd == 0.0)
+
+
+@dataclass(frozen=True)
+class PoseErrorRandomization:
+    """Per-episode randomisation of the pose errors for training (``enabled = false``: none).
+
+    Each magnitude is drawn uniformly in [0, max] with a uniformly random direction (per-joint
+    biases and the stamp offset uniformly in [−max, max] and [−max, 0])."""
+
+    enabled: bool = param(False, doc="draw pose errors per training episode")
+    handeye_translation_max: float = param(0.001, lo=0.0, hi=0.01, unit="m", doc="largest hand-eye translation error")
+    handeye_rotation_max: float = param(0.01, lo=0.0, hi=0.2, unit="rad", doc="largest hand-eye rotation error")
+    joint_bias_max: float = param(0.001, lo=0.0, hi=0.05, unit="rad", doc="largest bias of each joint")
+    stamp_offset_max: float = param(0.02, lo=0.0, hi=0.2, unit="s", doc="largest stamp offset magnitude")
+    drift_translation_rate_max: float = param(1e-4, lo=0.0, hi=0.001, unit="m/s", doc="largest drift speed")
+    drift_rotation_rate_max: float = param(5e-4, lo=0.0, hi=0.01, unit="rad/s", doc="largest drift rotation rate")
+    jitter_translation_sd_max: float = param(1e-4, lo=0.0, hi=0.005, unit="m", doc="largest translation jitter sd")
+    jitter_rotation_sd_max: float = param(1e-3, lo=0.0, hi=0.1, unit="rad", doc="largest rotation jitter sd")
+
+
+def _random_vector(rng: np.random.Generator, max_norm: float) -> _V3:
+    d = rng.normal(size=3)
+    d /= max(float(np.linalg.norm(d)), 1e-12)
+    return tuple(float(x) for x in d * rng.uniform(0.0, max_norm))
+
+
+def sample_pose_errors(cfg: PoseErrorRandomization, rng: np.random.Generator) -> PoseErrorConfig:
+    """One episode's errors drawn from ``cfg`` (all zero when ``cfg.enabled`` is false).
+
+    The training environment calls this at every episode reset and passes the result to
+    :class:`PerturbedScanSession` (or :meth:`PerturbedRollout.run`)."""
+    if not cfg.enabled:
+        return PoseErrorConfig()
+    return PoseErrorConfig(
+        handeye_translation=_random_vector(rng, cfg.handeye_translation_max),
+        handeye_rotation=_random_vector(rng, cfg.handeye_rotation_max),
+        joint_bias=tuple(float(x) for x in rng.uniform(-cfg.joint_bias_max, cfg.joint_bias_max, 7)),
+        stamp_offset=float(-rng.uniform(0.0, cfg.stamp_offset_max)),
+        drift_translation_rate=_random_vector(rng, cfg.drift_translation_rate_max),
+        drift_rotation_rate=_random_vector(rng, cfg.drift_rotation_rate_max),
+        jitter_translation_sd=float(rng.uniform(0.0, cfg.jitter_translation_sd_max)),
+        jitter_rotation_sd=float(rng.uniform(0.0, cfg.jitter_rotation_sd_max)))
+
+
+class PoseErrorModel:
+    """The believed capture pose under :class:`PoseErrorConfig` (module docstring).
+
+    Args:
+        kinematics: the true robot model (its mount is the true hand-eye).
+        errors: the injected errors.
+        T_world_base: (4, 4) robot base in world.
+        seed: seed of the jitter draws.
+    """
+
+    def __init__(self, kinematics: Kinematics, errors: PoseErrorConfig, T_world_base: np.ndarray = np.eye(4),
+                 seed: int = 0) -> None:
+        self.errors = errors
+        self.T_world_base = np.asarray(T_world_base, dtype=np.float64)
+        self._true = kinematics
+        E = make_pose(so3_exp(np.asarray(errors.handeye_rotation)), np.asarray(errors.handeye_translation))
+        self._believed = (kinematics if not (any(errors.handeye_translation) or any(errors.handeye_rotation))
+                          else Kinematics(T_flange_scanner=kinematics.T_flange_scanner @ E,
+                                          T_scanner_tcp=kinematics.T_scanner_tcp))
+        self._bias = np.asarray(errors.joint_bias, dtype=np.float64)
+        self._offset_ns = int(round(errors.stamp_offset * 1e9))
+        self._seed = seed
+        self.reset()
+
+    def reset(self, start_ns: int = 0) -> None:
+        """A new scan starting at ``start_ns`` (int ns, the drift's zero): jitter reseeded."""
+        self._start_ns = int(start_ns)
+        self._rng = np.random.default_rng(self._seed)
+
+    def true_pose(self, history: JointStateHistory, stamp_ns: int) -> np.ndarray:
+        """(4, 4) where the scanner really was at ``stamp_ns`` (raises StampError)."""
+        return self.T_world_base @ self._true.fk(history.at(stamp_ns).q, "scanner")
+
+    def believed_pose(self, history: JointStateHistory, stamp_ns: int) -> tuple[np.ndarray, np.ndarray]:
+        """(T_world_scanner (4, 4) believed, joints q_b (7,) rad) for a frame stamped ``stamp_ns``.
+
+        Raises:
+            StampError: the (offset) stamp is not bracketed by the history.
+        """
+        e = self.errors
+        q = history.at(int(stamp_ns) + self._offset_ns).q + self._bias
+        T = self.T_world_base @ self._believed.fk(q, "scanner")
+        tau = (int(stamp_ns) - self._start_ns) * 1e-9
+        if any(e.drift_rotation_rate):
+            T[:3, :3] = so3_exp(np.asarray(e.drift_rotation_rate) * tau) @ T[:3, :3]
+        T[:3, 3] += np.asarray(e.drift_translation_rate) * tau
+        if e.jitter_translation_sd > 0.0 or e.jitter_rotation_sd > 0.0:
+            n_t = self._rng.normal(0.0, e.jitter_translation_sd, 3)
+            n_w = self._rng.normal(0.0, e.jitter_rotation_sd, 3)
+            T = T @ make_pose(so3_exp(n_w), n_t)
+        return T, q
+
+
+@dataclass
+class PoseLog:
+    """Per integrated frame: true, believed (kinematic) and used poses, the registration report."""
+
+    T_true: list[np.ndarray] = field(default_factory=list)
+    T_kin: list[np.ndarray] = field(default_factory=list)
+    T_used: list[np.ndarray] = field(default_factory=list)
+    reports: list[RegistrationReport] = field(default_factory=list)
+
+    def errors(self, which: str = "used") -> np.ndarray:
+        """(n, 2) (translation m, rotation rad) of the ``which`` ("used" | "kin") poses vs true."""
+        poses = self.T_used if which == "used" else self.T_kin
+        out = []
+        for T, T0 in zip(poses, self.T_true):
+            D = np.linalg.inv(T0) @ T
+            c = np.clip((np.trace(D[:3, :3]) - 1.0) / 2.0, -1.0, 1.0)
+            out.append((float(np.linalg.norm(T[:3, 3] - T0[:3, 3])), float(np.arccos(c))))
+        return np.asarray(out, dtype=np.float64).reshape(-1, 2)
+
+
+class _IntegrationPoseResolver(CapturePoseResolver):
+    """Capture pose = believed pose (errors), then the online correction (if any)."""
+
+    def __init__(self, session: "PerturbedScanSession", model: PoseErrorModel) -> None:
+        super().__init__(session.kinematics, model.T_world_base)
+        self._session = session
+        self._model = model
+
+    def resolve(self, history: JointStateHistory, stamp_ns: int, drops: DropCounter) -> CapturedPose | None:
+        s = self._session
+        try:
+            T_kin, _ = self._model.believed_pose(history, stamp_ns)
+            T_true = self._model.true_pose(history, stamp_ns)
+            joints = history.at(stamp_ns)
+        except StampError as exc:
+            drops.count(exc.reason)
+            return None
+        T_used = T_kin
+        if s.corrector is not None and s.pending_frame is not None:
+            f = s.pending_frame
+            cfg = s.corrector.cfg
+            pts = depth_points(f.depth, f.K, cfg.depth_min, cfg.depth_max)
+            T_used, report = s.corrector.correct(pts, T_kin, s.memory.cloud())
+            s.log.reports.append(report)
+        s.log.T_true.append(T_true)
+        s.log.T_kin.append(T_kin)
+        s.log.T_used.append(T_used)
+        return CapturedPose(int(stamp_ns), joints, T_used)
+
+
+class PerturbedScanSession(ScanSession):
+    """A scan session whose frames are integrated with an erroneous (and optionally corrected) pose.
+
+    Args:
+        policy, kinematics, cfg, T_world_base: as :class:`ScanSession` (``kinematics`` is the
+            true model: control and proprioception use it).
+        errors: the injected errors (default none).
+        corrector: the online correction, or None (integrate the believed pose).
+        seed: jitter seed.
+    """
+
+    def __init__(self, policy: Policy, kinematics: Kinematics, cfg: SessionConfig = SessionConfig(),
+                 T_world_base: np.ndarray = np.eye(4), errors: PoseErrorConfig = PoseErrorConfig(),
+                 corrector: PoseCorrector | None = None, seed: int = 0) -> None:
+        super().__init__(policy, kinematics, cfg, T_world_base)
+        self.corrector = corrector
+        self.error_model = PoseErrorModel(kinematics, errors, self.T_world_base, seed)
+        self.pending_frame: DepthFrame | None = None
+        self.log = PoseLog()
+        self._resolver = _IntegrationPoseResolver(self, self.error_model)
+
+    def reset(self, workspace, success_fn=None, start_ns: int = 0) -> None:
+        """As :meth:`ScanSession.reset`; also resets the errors' clock (``start_ns``), the
+        corrector and the pose log."""
+        super().reset(workspace, success_fn)
+        self.error_model.reset(start_ns)
+        if self.corrector is not None:
+            self.corrector.reset()
+        self.log = PoseLog()
+
+    def step(self, frame: DepthFrame, history: JointStateHistory) -> StepRecord | None:
+        """As :meth:`ScanSession.step`, with the perturbed (and corrected) capture pose."""
+        self.pending_frame = frame
+        try:
+            return super().step(frame, history)
+        finally:
+            self.pending_frame = None
+
+
+@dataclass
+class PerturbedEpisode:
+    """A lockstep episode under pose errors: the rollout's result and the pose log."""
+
+    result: EpisodeResult
+    log: PoseLog
+    corrector: PoseCorrector | None
+
+
+class PerturbedRollout(LockstepRollout):
+    """Lockstep episodes (:class:`~oralscan.sim_twin.rollout.LockstepRollout`) whose session is a
+    :class:`PerturbedScanSession`; the same loop, frames rendered from the true pose."""
+
+    def run_perturbed(self, policy: Policy, errors: PoseErrorConfig = PoseErrorConfig(),
+                      corrector: PoseCorrector | None = None, seed: int | None = None,
+                      policy_name: str | None = None) -> PerturbedEpisode:
+        """One episode; ``seed`` (default ``cfg.seed``) seeds the scanner noise and the jitter."""
+        cfg = self.cfg
+        seed = cfg.seed if seed is None else int(seed)
+        wall0 = time.perf_counter()
+        kin, arm = self.kinematics, self.arm
+        session = PerturbedScanSession(policy, kin, cfg.session, self.T_world_base, errors, corrector, seed)
+        gate = DecisionGate(cfg.gate)
+        history = JointStateHistory(JointHistoryConfig(max_gap=max(0.05, 2.0 * cfg.tick)))
+        rng = np.random.default_rng(seed)
+        self.tracker.reset()
+        hist: list[tuple[float, float, float]] = []
+        fed = [0]
+        camera = [np.eye(4)]
+
+        def success(memory) -> bool:
+            cloud = memory.cloud()
+            new = np.asarray(cloud[fed[0]:], dtype=np.float64)
+            fed[0] = len(cloud)
+            self.tracker.update(new, camera[0])
+            tr = self.tracker
+            hist.append((tr.c_bar, tr.c_teeth, tr.c_adj_gum))
+            return is_success(lower_tail_quantile(tr.tooth_coverage))
+
+        arm.reset(self.q_start)
+        session.reset(cfg.workspace, success, start_ns=0)
+        gate.reset()
+        t, tick_ns = 0, cfg.tick_ns
+        # The arm rests at the start pose before the scan: joint states from before t = 0 let a
+        # negative stamp offset bracket the first frames.
+        for k in range(-int(np.ceil(-errors.stamp_offset / cfg.tick)), 1):
+            history.push(k * tick_ns, arm.q, arm.dq)
+        tcp, policy_s, clamped = [], [], 0
+        while not session.done:
+            T_tcp = self.T_world_base @ kin.fk(arm.q, "tcp")
+            while not gate.ready(t, T_tcp, session.target):
+                arm.advance(cfg.tick)
+                t += tick_ns
+                history.push(t, arm.q, arm.dq)
+                T_tcp = self.T_world_base @ kin.fk(arm.q, "tcp")
+            T_sc = self.T_world_base @ kin.fk(arm.q, "scanner")
+            camera[0] = T_sc
+            record = session.step(DepthFrame(t, self.scanner.render(T_sc, rng), self.scanner.K), history)
+            if record is None:
+                raise RolloutError(f"lockstep frame at {t} ns dropped: {session.drops.as_dict()}")
+            gate.mark(t)
+            tcp.append(record.T_world_tcp[:3, 3].copy())
+            policy_s.append(record.policy_s)
+            clamped += int(record.clamped_by_box or record.clamped_by_ball)
+            if not session.done:
+                arm.command(record.T_target)
+        h = np.asarray(hist, dtype=np.float64).reshape(-1, 3)
+        recon = np.array(session.memory.cloud(), dtype=np.float32)
+        metrics = episode_metrics(recon, self.reference, h[:, 0], cfg.session.horizon, cfg.coverage.tau_cov,
+                                  session.termination)
+        result = EpisodeResult(
+            jaw_id=self.jaw.id, policy=policy_name or type(policy).__name__, termination=session.termination,
+            metrics=metrics, c_bar=h[:, 0], c_teeth=h[:, 1], c_adj_gum=h[:, 2], reconstruction=recon,
+            tcp_positions=np.asarray(tcp).reshape(-1, 3), policy_time_s=np.asarray(policy_s),
+            sim_time_s=t * 1e-9, wall_time_s=time.perf_counter() - wall0, ik_failures=arm.ik_failures,
+            clamped_steps=clamped, invalid_actions=session.invalid_actions, contacts=arm.contacts(),
+            tau_cov=cfg.coverage.tau_cov, T_world_jaw=self.T_world_jaw.copy())
+        return PerturbedEpisode(result, session.log, corrector)
