@@ -67,7 +67,7 @@ def main() -> int:
     cfg = RolloutConfig(session=SessionConfig(horizon=args.horizon))
     makers = {
         "hold": lambda ro: HoldPolicy(),
-        "dense-sweep": lambda ro: DenseSweepPolicy(ro.jaw, ro.T_world_jaw, cfg.workspace, kin),
+        "dense-sweep": lambda ro: DenseSweepPolicy(ro.jaw, ro.T_world_jaw, cfg.workspace, kin, q_plan=ro.q_start),
         "nbv-volumetric": lambda ro: VolumetricNBVPolicy(cfg.workspace, kin),
         "nbv-frontier": lambda ro: FrontierNBVPolicy(cfg.workspace, kin),
     }
@@ -81,24 +81,27 @@ def main() -> int:
     print(f"lockstep rollouts, one core, kinematic arm, {args.jaws} held-out jaws x {args.horizon} steps")
     print(f"{'policy':<20} {'steps':>6} {'step med ms':>12} {'step p95 ms':>12} {'steps/s':>8} "
           f"{'act med ms':>11} {'act p95 ms':>11} {'act max ms':>11}")
-    for name, make in makers.items():
-        steps, acts, total_s, total_n = [], [], 0.0, 0
-        for ro in rollouts:
+    steps = {name: [] for name in makers}
+    acts = {name: [] for name in makers}
+    totals = {name: [0.0, 0] for name in makers}
+    for ro in rollouts:                       # policies interleaved per jaw: shared-machine noise spreads evenly
+        for name, make in makers.items():
             clock = _StepClock()
             t0 = time.perf_counter()
             r = ro.run(make(ro), name, observer=clock)
             stamps = np.asarray([t0] + clock.t)
-            steps.append(np.diff(stamps))
-            acts.append(r.policy_time_s)
-            total_s += stamps[-1] - t0
-            total_n += r.executed_steps
-        st = np.concatenate(steps) * 1e3
-        ac = np.concatenate(acts) * 1e3
+            steps[name].append(np.diff(stamps))
+            acts[name].append(r.policy_time_s)
+            totals[name][0] += stamps[-1] - t0
+            totals[name][1] += r.executed_steps
+    for name in makers:
+        st = np.concatenate(steps[name]) * 1e3
+        ac = np.concatenate(acts[name]) * 1e3
+        total_s, total_n = totals[name]
         print(f"{name:<20} {total_n:>6} {np.median(st):>12.2f} {np.percentile(st, 95):>12.2f} "
               f"{total_n / total_s:>8.1f} {np.median(ac):>11.2f} {np.percentile(ac, 95):>11.2f} {ac.max():>11.2f}")
     print(f"paper: full simulated step {PAPER_STEP_MS[0]} ms mean, p95 ~{PAPER_STEP_MS[1]} ms "
           f"(~{1e3 / PAPER_STEP_MS[0]:.0f} steps/s)")
-    print("act max includes the dense sweep's one-off plan on its first step.")
     tmp.cleanup()
     return 0
 

@@ -2,7 +2,7 @@
 
 The motion path is the runtime's own, piece for piece (:mod:`oralscan.runtime.service`): every
 100 Hz tick the newest measured joint state → a Cartesian TCP setpoint moved toward the current
-waypoint at no more than 0.9 × the supervisor's TCP speed caps → one DLS IK step from the measured
+waypoint at no more than ``speed_fraction`` × the supervisor's TCP speed caps → one DLS IK step from the measured
 state (:meth:`Kinematics.ik_step`, the runtime's damping and step bound) → the ruckig follower
 (:class:`~oralscan.runtime.trajectory.TrajectoryGenerator`) → the safety supervisor
 (:meth:`Supervisor.on_tick`: FR3 limits, TCP caps, staleness, liveliness, contact, e-stop) →
@@ -48,7 +48,7 @@ from .plan import CalibrationPlan
 from .recording import CollectRecording
 
 __all__ = ["CollectConfig", "CollectError", "Measurement", "Progress", "CollectSequencer",
-           "TickResult", "run_collect"]
+           "TickResult", "run_collect", "wait_camera_info"]
 
 
 @dataclass(frozen=True)
@@ -64,6 +64,10 @@ class CollectConfig:
                                   doc="a waypoint not reached in this time ends the run")
     ready_timeout_s: float = param(30.0, lo=1.0, hi=600.0, unit="s",
                                    doc="the drivers must be alive and streaming within this time")
+    speed_fraction: float = param(0.5, lo=0.05, hi=0.9,
+                                  doc="the TCP setpoint moves at this fraction of the supervisor's "
+                                      "TCP speed caps (the followed motion overshoots the setpoint's "
+                                      "speed a little; the runtime's scan uses 0.9)")
 
 
 class CollectError(RuntimeError):
@@ -190,27 +194,27 @@ class CollectSequencer:
         tcp = self.rt.safety.tcp
         dp = T_goal[:3, 3] - self._T_sp[:3, 3]
         n = float(np.linalg.norm(dp))
-        step = 0.9 * tcp.speed_max * self.dt
+        step = self.cfg.speed_fraction * tcp.speed_max * self.dt
         T = self._T_sp.copy()
         T[:3, 3] += dp if n <= step else dp * (step / n)
         w = so3_log(self._T_sp[:3, :3].T @ T_goal[:3, :3])
         th = float(np.linalg.norm(w))
-        rstep = 0.9 * tcp.angular_speed_max * self.dt
+        rstep = self.cfg.speed_fraction * tcp.angular_speed_max * self.dt
         T[:3, :3] = self._T_sp[:3, :3] @ so3_exp(w if th <= rstep else w * (rstep / th))
         self._T_sp = T
         return T
 
     def _joint_setpoint(self, q: np.ndarray, q_goal: np.ndarray) -> np.ndarray:
-        """A joint setpoint moved toward ``q_goal`` so that the TCP moves no faster than 0.9 × the
-        caps (first order: |J_v Δq|, |J_ω Δq| per tick)."""
+        """A joint setpoint moved toward ``q_goal`` so that the TCP moves no faster than
+        ``speed_fraction`` × the caps (first order: |J_v Δq|, |J_ω Δq| per tick)."""
         if self._q_sp is None:
             self._q_sp = q.copy()
         delta = q_goal - self._q_sp
         J = self.kin.jacobian(self._q_sp, "tcp")
         tcp = self.rt.safety.tcp
         v, w = float(np.linalg.norm(J[:3] @ delta)), float(np.linalg.norm(J[3:] @ delta))
-        s = min(1.0, 0.9 * tcp.speed_max * self.dt / max(v, 1e-12),
-                0.9 * tcp.angular_speed_max * self.dt / max(w, 1e-12))
+        f = self.cfg.speed_fraction * self.dt
+        s = min(1.0, f * tcp.speed_max / max(v, 1e-12), f * tcp.angular_speed_max / max(w, 1e-12))
         self._q_sp = self._q_sp + s * delta
         return self._q_sp
 
@@ -326,6 +330,31 @@ class CollectSequencer:
 # --------------------------------------------------------------------------------------------
 # On the bus
 # --------------------------------------------------------------------------------------------
+
+def wait_camera_info(session, keys: Keys, timeout_s: float) -> tuple[np.ndarray, int, int]:
+    """The scanner's intrinsics from its ``camera_info`` stream: (K (3, 3) px, width, height).
+
+    Raises:
+        CollectError: no valid camera_info within ``timeout_s``.
+    """
+    slot: bus.LatestSlot[bus.Received] = bus.LatestSlot()
+    sub = bus.subscribe(session, keys.camera_info, protocol.CAMERA_INFO, slot.put)
+    try:
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            _, rec = slot.get()
+            if rec is not None:
+                try:
+                    _, K, width, height = protocol.camera_info_arrays(rec.decode())
+                    return K, width, height
+                except ProtocolError:
+                    pass
+            time.sleep(0.05)
+    finally:
+        sub.undeclare()
+    raise CollectError(f"no camera_info on {keys.camera_info} within {timeout_s} s: is the "
+                       f"scanner driver running?")
+
 
 def run_collect(session, sequencer: CollectSequencer, recording: CollectRecording, keys: Keys,
                 stop: threading.Event | None = None) -> int:

@@ -236,7 +236,7 @@ class _Checker:
     def in_workspace(self, T_base_tcp: np.ndarray) -> bool:
         return self.supervisor.check_target(T_base_tcp, self.workspace).ok
 
-    def clearance(self, T_base_tcp: np.ndarray | np.ndarray) -> float:
+    def clearance(self, T_base_tcp: np.ndarray) -> float:
         """Smallest wand-surface distance (m) to the phantom over TCP poses (S, 4, 4) or (4, 4)."""
         T = np.asarray(T_base_tcp).reshape(-1, 4, 4)
         M = np.einsum("ij,njk,kl->nil", self.T_phantom_base, T, self.T_tcp_scanner)

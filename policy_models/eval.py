@@ -147,7 +147,7 @@ def make_policy(label: str, kind: str, arg: str | None, rollout: LockstepRollout
     if kind == "onnx":
         return OnnxPolicy(arg)
     if kind == "dense-sweep":
-        return DenseSweepPolicy(rollout.jaw, rollout.T_world_jaw, ws, rollout.kinematics)
+        return DenseSweepPolicy(rollout.jaw, rollout.T_world_jaw, ws, rollout.kinematics, q_plan=rollout.q_start)
     if kind == "nbv-volumetric":
         return VolumetricNBVPolicy(ws, rollout.kinematics)
     if kind == "nbv-frontier":
@@ -500,6 +500,9 @@ def main(argv: list[str] | None = None) -> int:
                                 reference_spacing=args.reference_spacing)
         for text in args.policy:
             parse_policy(text)
+        if args.mcap and (args.out / "mcap").exists():
+            raise ValueError(f"--mcap: {args.out / 'mcap'} exists and recordings are never overwritten; "
+                             "choose a new --out")
         jaw_refs(args.jaws, args.arch)
         report = evaluate(args.policy, settings, args.out, jobs=args.jobs, mcap=args.mcap,
                           command=f"oralscan-eval {argv_text}", progress=not args.quiet)

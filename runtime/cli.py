@@ -10,7 +10,15 @@ recording, ``runtime_summary.json`` (timing, counters, faults) and, in twin mode
 ``metrics.json`` and pictures.
 
 Exit status: 0 when the scan ended (success, horizon, far or stopped) or the service was stopped,
-1 when it ended in a fault, 2 on bad configuration, policy or calibration files.
+1 when it ended in a fault (or the drivers never came up), 2 on bad configuration, policy or
+calibration files (the message names the file).
+
+Real-time: with ``[control] realtime_priority = N`` every thread of the runtime runs under
+SCHED_FIFO — the event loop, the tick's timer thread and Zenoh's threads at N, the perception worker
+and the recorder at N − 1 (all of them hold the GIL at times, so none may be preempted by other
+programs while it does) — and so does the twin's 1 kHz arm thread; onnxruntime's own threads
+(created with the policy, before) stay normal. Where the OS refuses, the run goes on with normal
+scheduling and ``runtime_summary.json`` says why.
 """
 
 from __future__ import annotations
@@ -30,6 +38,7 @@ from pathlib import Path
 
 from oralscan.drivers import bus
 from oralscan.drivers.config import ConfigError
+from oralscan.drivers.protocol import Keys
 from oralscan.drivers.fr3.description import T_flange_scanner as nominal_T_flange_scanner
 from oralscan.runtime.handeye_file import CalibrationError, load_checked_calibration
 from oralscan.runtime.kinematics import Kinematics
@@ -38,6 +47,7 @@ from oralscan.runtime.runtime_config import CONFIG_DIR, RuntimeConfig, default_p
 from oralscan.runtime.sd_notify import Notifier
 from oralscan.runtime.service import RuntimeService, RunSummary
 from oralscan.runtime.state_machine import ScanState
+from oralscan.runtime.ticker import set_realtime_priority
 
 __all__ = ["main", "free_port"]
 
@@ -61,6 +71,11 @@ def _parser() -> argparse.ArgumentParser:
                    help="twin only: the jaw to scan: held-out:N, train:N, seed:N or a Teeth3DS .obj file")
     p.add_argument("--arch", choices=("lower", "upper"), default="lower", help="twin only: which arch")
     p.add_argument("--runs", type=Path, default=None, help="run folders go here (overrides [recording].dir)")
+    p.add_argument("--listen", action="append", default=None, metavar="ENDPOINT",
+                   help="Zenoh endpoint to listen on (repeatable; overrides [bus].listen, and the private "
+                        "free port of twin mode)")
+    p.add_argument("--connect", action="append", default=None, metavar="ENDPOINT",
+                   help="Zenoh endpoint to connect to (repeatable; overrides [bus].connect)")
     p.add_argument("--horizon", type=int, default=None, help="override [session].horizon (decisions)")
     p.add_argument("--quiet", action="store_true", help="no progress line")
     return p
@@ -94,11 +109,12 @@ def _run_dir(cfg: RuntimeConfig, override: Path | None) -> Path:
     return path
 
 
-def _start_twin(args: argparse.Namespace, cfg: RuntimeConfig, port: int, run_dir: Path) -> subprocess.Popen:
+def _start_twin(args: argparse.Namespace, cfg: RuntimeConfig, endpoint: str, run_dir: Path) -> subprocess.Popen:
     """The twin node as a child process, connected to the runtime's private endpoint."""
-    cmd = [sys.executable, "-m", "oralscan.sim_twin.node", "--connect", bus.endpoint(port),
+    cmd = [sys.executable, "-m", "oralscan.sim_twin.node", "--connect", endpoint,
            "--namespace", cfg.bus.namespace, "--jaw", args.jaw, "--arch", args.arch,
-           "--run-dir", str(run_dir), "--centre", *(str(c) for c in cfg.workspace.centre)]
+           "--run-dir", str(run_dir), "--centre", *(str(c) for c in cfg.workspace.centre),
+           "--realtime-priority", str(cfg.control.realtime_priority)]
     log = open(run_dir / "twin.log", "w")
     return subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL)
 
@@ -143,49 +159,87 @@ def _print_summary(summary: RunSummary, run_dir: Path, metrics: dict | None) -> 
     print("\n".join(lines))
 
 
-async def _serve(args: argparse.Namespace, cfg: RuntimeConfig, policy: OnnxPolicy, kin: Kinematics) -> int:
-    run_dir = _run_dir(cfg, args.runs)
+async def _serve(args: argparse.Namespace, cfg: RuntimeConfig, policy: OnnxPolicy, kin: Kinematics,
+                 run_dir: Path) -> int:
     twin = None
-    listen = list(cfg.bus.listen)
+    listen = list(args.listen or cfg.bus.listen)
+    connect = list(args.connect or cfg.bus.connect)
     if args.robot == "twin":
-        listen = [bus.endpoint(free_port())]
-    session = bus.open_session(listen=listen, connect=cfg.bus.connect, mode=cfg.bus.mode)
+        if not args.listen:
+            listen = [bus.endpoint(free_port())]
+        # started before this thread is raised to SCHED_FIFO (a child inherits the policy)
+        twin = _start_twin(args, cfg, listen[0], run_dir)
+    # Zenoh's threads inherit the policy of the thread that opens the session
+    sched = os.sched_getscheduler(0), os.sched_getparam(0)
+    priority_error = set_realtime_priority(cfg.control.realtime_priority)
+    session = bus.open_session(listen=listen, connect=connect, mode=cfg.bus.mode)
     notifier = Notifier()
-    service = RuntimeService(cfg, session, policy, kin, run_dir)
+    service = RuntimeService(cfg, session, policy, kin, run_dir, policy_path=policy.path)
     loop = asyncio.get_running_loop()
     for sig in (signal.SIGTERM, signal.SIGINT):
         loop.add_signal_handler(sig, service.request_stop)
     stop_progress = threading.Event()
     progress = None
+    failure: TimeoutError | None = None
     try:
-        if args.robot == "twin":
-            port = int(listen[0].rsplit(":", 1)[1])
-            twin = _start_twin(args, cfg, port, run_dir)
+        if twin is not None:
+            _wait_for_twin(session, cfg, twin)
         if not args.quiet and sys.stderr.isatty() or (not args.quiet and os.environ.get("ORALSCAN_PROGRESS")):
             progress = threading.Thread(target=_progress, args=(service, stop_progress), daemon=True)
             progress.start()
-        summary = await service.run(once=args.once, notifier=notifier)
+        try:
+            summary = await service.run(once=args.once, notifier=notifier)
+        except TimeoutError as exc:  # the drivers never came up: still leave the summary
+            failure, summary = exc, service.summary
     finally:
         stop_progress.set()
         if progress is not None:
             progress.join(timeout=1.0)
         notifier.stopping()
+        session.close()
+        if cfg.control.realtime_priority:
+            os.sched_setscheduler(0, *sched)
         metrics = None
         if twin is not None:
-            metrics = _finish_twin(twin, run_dir)
-        session.close()
+            metrics = _finish_twin(twin, run_dir, wait_for_metrics=service.scanned)
         notifier.close()
+    summary.priority_error = priority_error or service.priority_error
     (run_dir / "runtime_summary.json").write_text(json.dumps(summary.as_dict(), indent=2, default=str))
+    if failure is not None:
+        raise failure
     _print_summary(summary, run_dir, metrics)
     faulted = summary.termination == "fault" or service.supervisor.scan.state is ScanState.FAULT
     return 1 if faulted else 0
 
 
-def _finish_twin(twin: subprocess.Popen, run_dir: Path, timeout_s: float = 60.0) -> dict | None:
-    """Let the twin write its metrics (it does so when the scan ends), then stop it."""
+def _wait_for_twin(session, cfg: RuntimeConfig, twin: subprocess.Popen, timeout_s: float = 120.0) -> None:
+    """Block until the twin's drivers hold their liveliness tokens, so that its start-up (MuJoCo,
+    the jaw, the renderer: seconds on a busy host) is not counted in the supervisor's grace.
+
+    Raises:
+        TimeoutError: the twin exited or did not come up within ``timeout_s``.
+    """
+    watcher = bus.LivelinessWatcher(session, Keys(cfg.bus.namespace))
+    try:
+        deadline = time.monotonic() + timeout_s
+        for node in cfg.safety.staleness.required_drivers:
+            while not watcher.wait(node, True, timeout_s=0.2):
+                if twin.poll() is not None:
+                    raise TimeoutError(f"the twin exited with status {twin.returncode} before "
+                                       f"'{node}' came up (see twin.log in the run folder)")
+                if time.monotonic() > deadline:
+                    raise TimeoutError(f"the twin's '{node}' did not come up within {timeout_s} s")
+    finally:
+        watcher.close()
+
+
+def _finish_twin(twin: subprocess.Popen, run_dir: Path, wait_for_metrics: bool,
+                 timeout_s: float = 30.0) -> dict | None:
+    """Let the twin write its metrics (it does so once a scan that scanned has ended), then stop it."""
     metrics_path = run_dir / "metrics.json"
     deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline and twin.poll() is None and not metrics_path.exists():
+    while wait_for_metrics and time.monotonic() < deadline and twin.poll() is None \
+            and not metrics_path.exists():
         time.sleep(0.1)
     if twin.poll() is None:
         twin.send_signal(signal.SIGTERM)
@@ -206,11 +260,15 @@ def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     try:
         cfg, policy, kin = _load(args)
+        run_dir = _run_dir(cfg, args.runs)
     except (ConfigError, PolicyError, CalibrationError) as exc:
         print(f"oralscan-runtime: {exc}", file=sys.stderr)
         return 2
+    except OSError as exc:
+        print(f"oralscan-runtime: cannot create the run folder: {exc}", file=sys.stderr)
+        return 2
     try:
-        return asyncio.run(_serve(args, cfg, policy, kin))
+        return asyncio.run(_serve(args, cfg, policy, kin, run_dir))
     except (TimeoutError, ValueError) as exc:
         print(f"oralscan-runtime: {exc}", file=sys.stderr)
         return 1

@@ -23,11 +23,18 @@ the kinematic pose:
    information matrix ≥ ``min_constraint``: a flat or cylindrical patch lets ICP slide), the
    step from the prediction ≤ (``max_step_translation``, ``max_step_rotation``) and the total
    offset ≤ (``max_translation``, ``max_rotation``);
-5. **filter**: an accepted frame moves the offset toward its measurement by ``gain`` on SE(3)
+5. **filter**: an accepted frame whose ICP result moves its points by at least ``min_update``
+   (RMS) from the prediction moves the offset toward its measurement by ``gain`` on SE(3)
    (``T_corr ← T_corr · Exp(gain · Log(T_corr⁻¹ · T_meas))``); the frame is integrated with the
-   updated offset applied. A rejected frame is counted by reason
+   offset applied. The deadband keeps ICP's own noise out of the offset: registering every frame
+   to a model built from earlier corrected frames otherwise lets the pose random-walk (the
+   odometry drift of any scan-to-model tracker without loop closure). A rejected frame is counted by reason
    (:attr:`PoseCorrector.rejected`) and integrated with the prediction (the last accepted
-   offset; the plain kinematic pose before any acceptance).
+   offset; the plain kinematic pose before any acceptance) — except a frame that overlaps the
+   model but disagrees with it (:data:`INCONSISTENT`): with ``skip_inconsistent`` its report says
+   ``integrate = False`` and the session drops it (reason ``registration``) rather than smear a
+   wrong patch into the model that later frames would register to (at most ``max_skips`` frames
+   in a row: a disagreement that persists is the model's, and the scan must go on).
 
 Disabled (``enabled = false``, the default) :meth:`PoseCorrector.correct` returns the kinematic
 pose unchanged and costs nothing, so a runtime without the switch behaves exactly as before.
@@ -53,11 +60,15 @@ from oralscan.drivers.transforms import invert_pose, rotation_angle, so3_exp, so
 from oralscan.runtime.observation import DEPTH_MAX, DEPTH_MIN, check_depth, check_intrinsics
 
 __all__ = ["RegistrationConfig", "RegistrationReport", "PoseCorrector", "depth_points",
-           "REJECT_REASONS"]
+           "REJECT_REASONS", "INCONSISTENT"]
 
 REJECT_REASONS = ("no_model", "few_points", "no_overlap", "low_fitness", "high_rmse", "degenerate",
                   "step_too_large", "correction_too_large")
 """Why a frame's registration can be rejected (keys of :attr:`PoseCorrector.rejected`)."""
+
+INCONSISTENT = frozenset({"high_rmse", "step_too_large", "correction_too_large"})
+"""Rejections where the frame overlaps the model but disagrees with it: with ``skip_inconsistent``
+such a frame is not integrated at all (:attr:`RegistrationReport.integrate` is False)."""
 
 
 @dataclass(frozen=True)
@@ -80,7 +91,7 @@ class RegistrationConfig:
         (0.0015, 0.0005), lo=1e-5, hi=0.02, unit="m",
         doc="ICP correspondence distance per stage, coarse to fine (the last one scores fitness)")
     max_iterations: int = param(10, lo=1, hi=200, doc="ICP iterations per stage")
-    min_fitness: float = param(0.6, lo=0.0, hi=1.0, doc="accept: fraction of frame points matched at the last stage")
+    min_fitness: float = param(0.4, lo=0.0, hi=1.0, doc="accept: fraction of frame points matched at the last stage")
     max_inlier_rmse: float = param(0.00025, lo=1e-6, hi=0.01, unit="m", doc="accept: RMSE of the matched points")
     min_constraint: float = param(0.003, lo=0.0, hi=1.0,
                                   doc="accept: smallest eigenvalue of the normalised point-to-plane information")
@@ -90,8 +101,14 @@ class RegistrationConfig:
                                      doc="accept: rotation of the ICP result from the prediction")
     max_translation: float = param(0.005, lo=0.0, hi=0.1, unit="m", doc="accept: translation of the total offset")
     max_rotation: float = param(0.09, lo=0.0, hi=1.0, unit="rad", doc="accept: rotation of the total offset")
+    min_update: float = param(0.00003, lo=0.0, hi=0.005, unit="m",
+                              doc="deadband: an accepted frame moving its points by less (RMS) leaves the offset")
     gain: float = param(1.0, lo=0.0, hi=1.0, lo_open=True,
                         doc="filter gain: fraction of an accepted frame's innovation taken into the offset")
+    skip_inconsistent: bool = param(True, doc="do not integrate a frame rejected as inconsistent with the model "
+                                             "(high_rmse, step_too_large, correction_too_large)")
+    max_skips: int = param(5, lo=0, hi=1000,
+                           doc="after this many consecutive skipped frames the next one is integrated anyway")
     depth_min: float = param(DEPTH_MIN, lo=0.0, hi=0.1, unit="m", doc="nearest depth used for registration")
     depth_max: float = param(DEPTH_MAX, lo=0.0, hi=0.1, unit="m", doc="farthest depth used for registration")
 
@@ -109,10 +126,13 @@ class RegistrationReport:
     Attributes:
         status: "accepted" | "rejected" | "disabled".
         reason: the rejection reason (one of :data:`REJECT_REASONS`), "" otherwise.
+        integrate: False when the frame should not be integrated (an inconsistent frame with
+            ``skip_inconsistent``); the returned pose is then the prediction, for the record.
         fitness: matched fraction of the frame's points (last ICP stage; NaN if ICP did not run).
         inlier_rmse: m, RMSE of the matched points (NaN if ICP did not run).
         constraint: smallest eigenvalue of the normalised information matrix (NaN if not run).
         step_translation, step_rotation: m, rad, ICP result relative to the prediction.
+        displacement: m, RMS motion of the frame's points from the prediction to the ICP result.
         offset_translation, offset_rotation: m, rad, the filtered offset after this frame.
         n_source, n_target: frame and model-crop points used.
         elapsed_s: wall time of the call, s.
@@ -120,11 +140,13 @@ class RegistrationReport:
 
     status: str
     reason: str = ""
+    integrate: bool = True
     fitness: float = math.nan
     inlier_rmse: float = math.nan
     constraint: float = math.nan
     step_translation: float = math.nan
     step_rotation: float = math.nan
+    displacement: float = math.nan
     offset_translation: float = 0.0
     offset_rotation: float = 0.0
     n_source: int = 0
@@ -177,7 +199,7 @@ def _orthonormal(T: np.ndarray) -> np.ndarray:
 
 
 def _cloud(points: np.ndarray) -> o3d.geometry.PointCloud:
-    return o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.ascontiguousarray(points, dtype=np.float64)))
+    return o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.array(points, dtype=np.float64)))
 
 
 class PoseCorrector:
@@ -205,7 +227,11 @@ class PoseCorrector:
         self.T_corr = np.eye(4)
         """(4, 4) the filtered offset (camera side or world side, see ``cfg.frame``)."""
         self.accepted = 0
+        """Frames whose registration passed every check."""
+        self.updates = 0
+        """Accepted frames that moved the offset (displacement ≥ ``min_update``)."""
         self.rejected.clear()
+        self._skips = 0
         self.last_report: RegistrationReport | None = None
 
     def apply(self, T_world_camera_kin: np.ndarray) -> np.ndarray:
@@ -256,8 +282,10 @@ class PoseCorrector:
     def _reject(self, reason: str, T_pred: np.ndarray, t0: float, **info) -> tuple[np.ndarray, RegistrationReport]:
         self.rejected[reason] += 1
         ot, orot = self._offset_size()
-        return T_pred, RegistrationReport("rejected", reason, offset_translation=ot, offset_rotation=orot,
-                                          elapsed_s=time.perf_counter() - t0, **info)
+        integrate = not (self.cfg.skip_inconsistent and reason in INCONSISTENT and self._skips < self.cfg.max_skips)
+        self._skips = 0 if integrate else self._skips + 1
+        return T_pred, RegistrationReport("rejected", reason, integrate, offset_translation=ot,
+                                          offset_rotation=orot, elapsed_s=time.perf_counter() - t0, **info)
 
     def _offset_size(self) -> tuple[float, float]:
         return float(np.linalg.norm(self.T_corr[:3, 3])), rotation_angle(self.T_corr[:3, :3])
@@ -297,12 +325,18 @@ class PoseCorrector:
         info["step_rotation"] = rotation_angle(step[:3, :3])
         if info["step_translation"] > c.max_step_translation or info["step_rotation"] > c.max_step_rotation:
             return self._reject("step_too_large", T_pred, t0, **info)
+        src_pts = np.asarray(source.points)
+        moved = src_pts @ (T[:3, :3] - T_pred[:3, :3]).T + (T[:3, 3] - T_pred[:3, 3])
+        info["displacement"] = float(np.sqrt(np.mean(np.einsum("ij,ij->i", moved, moved))))
         measured = self._offset_of(T, T_kin)
         if (np.linalg.norm(measured[:3, 3]) > c.max_translation
                 or rotation_angle(measured[:3, :3]) > c.max_rotation):
             return self._reject("correction_too_large", T_pred, t0, **info)
-        self.T_corr = _orthonormal(self.T_corr @ _scaled(invert_pose(self.T_corr) @ measured, c.gain))
         self.accepted += 1
+        self._skips = 0
+        if info["displacement"] >= c.min_update:
+            self.T_corr = _orthonormal(self.T_corr @ _scaled(invert_pose(self.T_corr) @ measured, c.gain))
+            self.updates += 1
         ot, orot = self._offset_size()
         return self.apply(T_kin), RegistrationReport("accepted", offset_translation=ot, offset_rotation=orot,
                                                      elapsed_s=time.perf_counter() - t0, **info)

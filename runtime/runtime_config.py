@@ -116,6 +116,10 @@ class RecordingConfig:
                                    doc="publish and record the accumulated cloud every N decisions")
     status_rate_hz: float = param(10.0, lo=0.5, hi=100.0, unit="Hz", doc="status message rate")
     tf_every_ticks: int = param(5, lo=1, hi=1000, doc="record TF every N control ticks")
+    reorder_window_s: float = param(
+        0.3, lo=0.0, hi=2.0, unit="s",
+        doc="messages wait this long before they are written, so the file is in log-time order "
+            "though several threads record (a crash loses at most this plus the flush interval)")
 
 
 @dataclass(frozen=True)

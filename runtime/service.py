@@ -25,13 +25,14 @@ from __future__ import annotations
 
 import asyncio
 import gc
+import heapq
 import json
 import os
 import sys
 import threading
 import time
 from collections import deque
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -55,7 +56,10 @@ from oralscan.runtime.ticker import Ticker, percentile_summary, set_realtime_pri
 from oralscan.runtime.trajectory import TrajectoryGenerator
 from oralscan.runtime.workspace import WorkspaceConfig
 
-__all__ = ["RuntimeService", "RunSummary"]
+__all__ = ["RuntimeService", "RunSummary", "JOINT_RING_CAPACITY"]
+
+JOINT_RING_CAPACITY = 512
+"""Joint states the worker's hand-over ring keeps (2 s at 250 Hz); oralscan-replay mimics it."""
 
 _STATE_CODES = {ScanState.IDLE: 0, ScanState.APPROACH: 1, ScanState.SCANNING: 2, ScanState.DONE: 3,
                 ScanState.FAULT: 4, ScanState.RETRACT: 5}
@@ -95,11 +99,12 @@ class RunSummary:
     latency: dict[str, Any] = field(default_factory=dict)
     counters: dict[str, Any] = field(default_factory=dict)
     recording: str = ""
+    priority_error: str | None = None
 
     def as_dict(self) -> dict[str, Any]:
         return dict(termination=self.termination, steps=self.steps, faults=self.faults,
                     control=self.control, perception=self.perception, latency=self.latency,
-                    counters=self.counters, recording=self.recording)
+                    counters=self.counters, recording=self.recording, priority_error=self.priority_error)
 
 
 @dataclass
@@ -120,11 +125,14 @@ class RuntimeService:
         policy: the policy the scan session runs.
         kinematics: FK/IK with the hand-eye transform in use (calibrated or nominal).
         run_dir: folder for this run's recording; None records nothing.
+        policy_path: the policy's file, recorded with each scan so ``oralscan-replay`` can rerun it.
     """
 
     def __init__(self, cfg: RuntimeConfig, session: zenoh.Session, policy: Policy,
-                 kinematics: Kinematics, run_dir: Path | None = None) -> None:
+                 kinematics: Kinematics, run_dir: Path | None = None,
+                 policy_path: Path | None = None) -> None:
         self.cfg = cfg
+        self.policy_path = policy_path
         self.keys = Keys(cfg.bus.namespace)
         self._z = session
         self.kin = kinematics
@@ -145,7 +153,8 @@ class RuntimeService:
 
         # hand-over from Zenoh threads
         self._joint_latest: bus.LatestSlot[bus.Received] = bus.LatestSlot()
-        self._joint_ring: bus.RingBuffer[bus.Received] = bus.RingBuffer(512)
+        self._joint_ring: bus.RingBuffer[bus.Received] = bus.RingBuffer(JOINT_RING_CAPACITY)
+        self._joint_pending: deque[bus.Received] = deque()  # drained but received after the decision time
         self._depth_latest: bus.LatestSlot[bus.Received] = bus.LatestSlot()
         self._depth_arrived = threading.Event()       # set by the depth callback, wakes the worker
         self._info_latest: bus.LatestSlot[bus.Received] = bus.LatestSlot()
@@ -176,6 +185,7 @@ class RuntimeService:
         self._last_depth_recv: int | None = None
         self._termination: str | None = None
         self._scan_requested = False
+        self.scanned = False                          # a scan reached SCANNING (the twin then scores it)
         self._status_snapshot: dict[str, Any] = {"state": ScanState.IDLE}
         self._stopping = False
         self._seeded = False                          # follower reset from a supervisor command
@@ -188,6 +198,7 @@ class RuntimeService:
         self._worker_enabled = threading.Event()
 
         self._recorder: Recorder | None = None
+        self._late_records = 0
         self._record_stop = threading.Event()
         self._alive_token = None
         self._watcher: bus.LivelinessWatcher | None = None
@@ -326,6 +337,18 @@ class RuntimeService:
         q_pre = self._solve_ik(T_pre, "approach pose")
         self._waypoints = deque([_Waypoint("joint", q=q_pre), _Waypoint("cart", T_base_tcp=T_start)])
         self._waypoint_since = time.time_ns()
+        self._record_scan_start(time.time_ns())
+
+    def _record_scan_start(self, now: int) -> None:
+        """Record what ``oralscan-replay`` needs to rerun this scan (on the scan/start topic)."""
+        from oralscan.drivers.config import to_dict
+        params = {"config": to_dict(replace(self.cfg, workspace=self.workspace)),
+                  "policy": str(self.policy_path) if self.policy_path is not None else "",
+                  "T_flange_scanner": self.kin.T_flange_scanner.tolist(),
+                  "T_scanner_tcp": self.kin.T_scanner_tcp.tolist()}
+        msg = protocol.make(protocol.STRING, data=json.dumps(params))
+        self._record_ring.put(("raw", self.keys.scan_start, protocol.STRING,
+                               protocol.encode(protocol.STRING, msg), now))
 
     def stop_scan(self) -> None:
         """Stop scanning (operator): the scan ends as 'stopped' and the arm retracts."""
@@ -341,8 +364,6 @@ class RuntimeService:
                                     active=False))
             return
         self._event(event)
-        self._estop = False
-        self._contact = False
         if self.supervisor.scan.state is ScanState.RETRACT:
             self._plan_retract()
 
@@ -392,7 +413,8 @@ class RuntimeService:
         if got is not None:
             self._seen["estop"], rec = got
             try:
-                self._estop = bool(rec.decode().engaged) or self._estop
+                # the newest e-stop message is the input: engaged until a release arrives
+                self._estop = bool(rec.decode().engaged)
             except ProtocolError:
                 self._rejected += 1
         got = self._contact_latest.get_newer(self._seen["contact"])
@@ -444,6 +466,7 @@ class RuntimeService:
                 if not self._waypoints:
                     if state is ScanState.APPROACH:
                         self.supervisor.scan.approached()
+                        self.scanned = True
                         self._T_goal = self.kin.fk(self._q_meas, "tcp")
                         self._worker_enabled.set()
                     else:
@@ -574,9 +597,26 @@ class RuntimeService:
             messages_rejected=self._rejected)
 
     # ------------------------------------------------------------------ perception worker
-    def _drain_joint_ring(self) -> None:
-        """Decode the joint states that arrived since the last call into the history (worker)."""
-        for rec in self._joint_ring.drain():
+    def _background_priority(self) -> None:
+        """Worker and recorder: one step below the control loop when it runs real-time.
+
+        They hold the GIL while in Python; at normal priority a busy host could preempt them
+        mid-hold and so stall the real-time control tick behind them (priority inversion).
+        """
+        priority = self.cfg.control.realtime_priority
+        if priority:
+            set_realtime_priority(max(1, priority - 1))
+
+    def _drain_joint_ring(self, until_ns: int) -> None:
+        """Push the joint states received up to ``until_ns`` (int ns) into the history (worker).
+
+        Later ones wait for the next call, so the history at a decision taken at ``until_ns``
+        holds exactly the states received by then: the rule ``oralscan-replay`` repeats.
+        """
+        pending = self._joint_pending
+        pending.extend(self._joint_ring.drain())
+        while pending and pending[0].recv_ns <= until_ns:
+            rec = pending.popleft()
             try:
                 stamp, q, dq = protocol.joint_state_arrays(rec.decode())
                 self.history.push(stamp, q, dq)
@@ -585,13 +625,14 @@ class RuntimeService:
 
     def _worker(self) -> None:
         """Perception worker: sleeps until a depth frame arrives, then perceives and decides."""
+        self._background_priority()
         poll = self.cfg.perception.poll_s
         while not self._worker_stop.is_set():
             if not self._worker_enabled.wait(timeout=poll):
                 continue  # not scanning: the bounded joint ring keeps the last seconds
             self._depth_arrived.wait(timeout=poll)
             self._depth_arrived.clear()
-            self._drain_joint_ring()
+            self._drain_joint_ring(time.time_ns())
             got = self._depth_latest.get_newer(self._depth_seen)
             if got is None:
                 continue
@@ -619,7 +660,8 @@ class RuntimeService:
         # wait briefly for the joint state that brackets the frame's capture stamp
         deadline = time.monotonic() + self.cfg.perception.joint_wait_s
         while True:
-            self._drain_joint_ring()
+            now = time.time_ns()  # the decision time: the history holds what arrived by now
+            self._drain_joint_ring(now)
             try:
                 newest = self.history.latest()
             except StampError:
@@ -629,7 +671,6 @@ class RuntimeService:
             time.sleep(0.002)
         if newest is None:
             return
-        now = time.time_ns()
         T_now = self.session.tcp_pose(newest.q)
         if not self.gate.ready(now, T_now, self.session.target):
             return
@@ -687,10 +728,28 @@ class RuntimeService:
 
     # ------------------------------------------------------------------ recorder thread
     def _record_loop(self) -> None:
+        """Recorder thread: write the ring into the MCAP in log-time order.
+
+        Items are put by several threads, each stamped just before its put, so they can arrive a
+        little out of order; they wait ``recording.reorder_window_s`` in a heap and leave it
+        sorted. One that arrives later than that is still written (counted in ``late_records``).
+        """
+        self._background_priority()
+        window_ns = int(self.cfg.recording.reorder_window_s * 1e9)
+        heap: list[tuple[int, int, tuple]] = []
+        order = 0
+        last_written = -1
         while True:
             stop = self._record_stop.wait(0.02)
             for item in self._record_ring.drain():
-                _, key, typename, payload, t = item
+                heapq.heappush(heap, (item[4], order, item))
+                order += 1
+            horizon = time.time_ns() - window_ns
+            while heap and (stop or heap[0][0] <= horizon):
+                t, _, (_, key, typename, payload, _) = heapq.heappop(heap)
+                if t < last_written:
+                    self._late_records += 1
+                last_written = max(last_written, t)
                 if self._recorder is not None:
                     try:
                         self._recorder.record(key, typename, payload, t)
@@ -754,6 +813,9 @@ class RuntimeService:
             alive = all(self._watcher.alive(n) for n in self.cfg.safety.staleness.required_drivers)
             if alive and self._q_meas is not None and self.supervisor.last_command is not None:
                 return
+            latched = self.supervisor.status().latched
+            if latched is not None:
+                raise TimeoutError(f"the drivers did not come up: {latched.rule.value}: {latched.detail}")
             await asyncio.sleep(0.05)
         raise TimeoutError(f"drivers {list(self.cfg.safety.staleness.required_drivers)} did not come up "
                            f"within {timeout_s} s (alive: {sorted(self._watcher.nodes())}, "
@@ -800,6 +862,7 @@ class RuntimeService:
         s.latency = {"frame_to_command": percentile_summary(self._latency_s)}
         s.counters = {"commands_sent": self._commands_sent, "messages_rejected": self._rejected,
                       "joint_states": self._joint_latest.seq, "depth_frames": self._depth_latest.seq,
-                      "record_ring_dropped": self._record_ring.dropped}
+                      "record_ring_dropped": self._record_ring.dropped,
+                      "late_records": self._late_records}
         if self.session.steps and not s.steps:
             s.steps = self.session.steps

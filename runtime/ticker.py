@@ -111,7 +111,7 @@ class Ticker:
             raise ValueError(f"period_s must be > 0, got {period_s!r}")
         self._loop = loop
         self._period_ns = int(round(period_s * 1e9))
-        self._callback = callback
+        self._callback: Callable[[int], None] | None = callback
         self._stop = threading.Event()
         self._busy = threading.Event()
         self.stats = TickStats(period_s)
@@ -123,9 +123,12 @@ class Ticker:
         self._thread.start()
 
     def stop(self) -> None:
+        """Stop ticking and let go of the callback (a bound method would otherwise keep its
+        object alive in a reference cycle until the interpreter's last collection)."""
         self._stop.set()
         if self._thread.is_alive() and threading.current_thread() is not self._thread:
             self._thread.join(timeout=1.0)
+        self._callback = None
 
     def _run(self) -> None:
         self.priority_error = set_realtime_priority(self._priority)
@@ -152,9 +155,13 @@ class Ticker:
                 next_ns += int(missed) * self._period_ns
 
     def _fire(self, deadline_ns: int, woke_ns: int) -> None:
+        callback = self._callback
+        if callback is None:  # stopped while this tick was queued on the loop
+            self._busy.clear()
+            return
         start = time.monotonic_ns()
         try:
-            self._callback(deadline_ns)
+            callback(deadline_ns)
         finally:
             end = time.monotonic_ns()
             self.stats.add((start - deadline_ns) / 1e9, (end - start) / 1e9, (woke_ns - deadline_ns) / 1e9)

@@ -149,8 +149,9 @@ class ScanEnv:
         return ro
 
     # ---------------------------------------------------------------- episode
-    def reset(self, jaw_seed: int | None = None) -> tuple[np.ndarray, np.ndarray]:
-        """Start an episode on ``jaw_seed`` (default: a random training jaw).
+    def reset(self, jaw_seed: int | None = None, noise_seed: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """Start an episode on ``jaw_seed`` (default: a random training jaw) with scanner-noise
+        seed ``noise_seed`` (default: drawn from the env's generator).
 
         Returns:
             (memory (C, 51, 55, 30) float32, proprio (21,) float32) after the first frame.
@@ -163,7 +164,7 @@ class ScanEnv:
         self.session = ScanSession(_ZeroPolicy(), ro.kinematics, rc.session, ro.T_world_base)
         self.gate = DecisionGate(rc.gate)
         self.history = JointStateHistory(JointHistoryConfig(max_gap=max(0.05, 2.0 * rc.tick)))
-        self.noise = np.random.default_rng(int(self.rng.integers(2**31)))
+        self.noise = np.random.default_rng(int(self.rng.integers(2**31)) if noise_seed is None else int(noise_seed))
         ro.tracker.reset()
         self._fed = 0
         self._camera = np.eye(4)

@@ -15,9 +15,21 @@ The twin runs the production drivers on simulated hardware:
   ``metrics.json``, ``coverage.png`` (coverage over steps) and ``reconstruction.png`` (the cloud
   coloured by per-tooth coverage) in ``--run-dir``.
 
-Clock: the driver is given the clock ``t0 + simulation time``, so joint-state stamps and depth
-capture stamps are exactly consistent (both are ``t0 +`` the simulation time of the state they
-show), and with real-time pacing they track the host clock.
+Clock (:class:`SimClock`): the driver and the depth source stamp with ``t0 + simulation time``,
+where ``t0`` is fixed at the first physics step, so joint-state stamps and depth capture stamps are
+exactly consistent (both are ``t0 +`` the simulation time of the state they show). The arm is paced
+to the wall clock 1 ms per read, but a read that comes late is not made up for (the robot's
+:class:`~oralscan.drivers.fr3.robot_interface.Pacer` restarts its schedule), so on an overloaded
+host simulation time — and with it every twin stamp — falls behind the host clock; the runtime
+never compares a stamp with its own clock (staleness is judged by receive time, capture poses by
+stamps only), so this changes nothing but the recorded publish times.
+
+Fault injection (tests, demonstrations): the query ``<ns>/twin/inject`` with a ``std_msgs/String``
+payload ``pause_depth`` / ``resume_depth`` (the scanner keeps its liveliness but sends no frames)
+or ``scanner_off`` / ``scanner_on`` (the scanner driver stops and drops its liveliness token, or
+starts again) answers with a ``std_msgs/String`` naming what it did. ``--realtime-priority N``
+runs the arm's 1 kHz driver thread under SCHED_FIFO, so the simulated robot keeps its rate on a
+busy host.
 """
 
 from __future__ import annotations
@@ -36,6 +48,7 @@ import numpy as np
 
 from oralscan.drivers import bus, protocol
 from oralscan.drivers.fr3.driver import FR3Driver
+from oralscan.drivers.fr3.driver_config import DriverConfig
 from oralscan.drivers.protocol import Keys, ProtocolError
 from oralscan.drivers.scanner.driver import ScannerDriver
 from oralscan.drivers.scanner.source import DepthSource, Intrinsics
@@ -48,7 +61,7 @@ from oralscan.sim_twin.mujoco_robot import MujocoRobot
 from oralscan.sim_twin.scanner import SimScanner, SimScannerConfig, depth_to_points
 from oralscan.sim_twin.world import World
 
-__all__ = ["TwinArm", "TwinDepthSource", "Evaluator", "resolve_jaw", "main"]
+__all__ = ["SimClock", "TwinArm", "TwinDepthSource", "Evaluator", "resolve_jaw", "inject_key", "main"]
 
 # The runtime's RuntimeStatus states that mean "the scan is over".
 _STATE_DONE, _STATE_FAULT, _STATE_RETRACT, _STATE_SCANNING = 3, 4, 5, 2
@@ -75,6 +88,35 @@ def resolve_jaw(spec: str, arch: str = "lower") -> JawModel:
     if not 0 <= n < len(seeds):
         raise ValueError(f"jaw {spec!r}: index {n} outside the {kind} split (0..{len(seeds) - 1})")
     return generate_jaw(int(seeds[n]), arch)
+
+
+def inject_key(namespace: str) -> str:
+    """Key of the twin's fault-injection query (see the module docstring)."""
+    return f"{namespace}/twin/inject"
+
+
+class SimClock:
+    """Bus time of the twin: ``t0 + simulation time``, ``t0`` fixed at the first call.
+
+    Args:
+        world: the world whose ``time_ns`` (int ns of simulation time) is mapped.
+    """
+
+    def __init__(self, world: World) -> None:
+        self.world = world
+        self._t0: int | None = None
+        self._lock = threading.Lock()
+
+    def stamp(self, sim_ns: int) -> int:
+        """Bus stamp (int ns) of the simulation instant ``sim_ns``."""
+        with self._lock:
+            if self._t0 is None:
+                self._t0 = time.time_ns() - int(self.world.time_ns)
+            return self._t0 + int(sim_ns)
+
+    def now(self) -> int:
+        """Bus stamp of the world's current simulation time."""
+        return self.stamp(self.world.time_ns)
 
 
 class TwinArm(MujocoRobot):
@@ -112,15 +154,17 @@ class TwinDepthSource(DepthSource):
 
     Every ``period_s`` of simulation time it renders the jaw from the scanner pose of the arm's
     latest state (FK of the same URDF the world uses) and yields it stamped ``t0 + sim time``.
-    It also keeps the recent frames' world points for the evaluator.
+    It also keeps the recent frames' world points for the evaluator. While :attr:`paused` is
+    set it renders nothing (a scanner that stopped delivering frames).
     """
 
-    def __init__(self, arm: TwinArm, scanner: SimScanner, kinematics: Kinematics, t0_ns: int,
+    def __init__(self, arm: TwinArm, scanner: SimScanner, kinematics: Kinematics, clock: SimClock,
                  period_s: float = 0.05, seed: int = 0) -> None:
-        self.arm, self.scanner, self.kin, self.t0_ns = arm, scanner, kinematics, t0_ns
+        self.arm, self.scanner, self.kin, self.clock = arm, scanner, kinematics, clock
         self.period_ns = int(period_s * 1e9)
         self._rng = np.random.default_rng(seed)
         self._closed = threading.Event()
+        self.paused = threading.Event()
         self.frames_by_stamp: dict[int, tuple[np.ndarray, np.ndarray]] = {}
         self._order: deque[int] = deque()
         self._lock = threading.Lock()
@@ -136,13 +180,13 @@ class TwinDepthSource(DepthSource):
         next_t = self.arm.snapshot()[0] + self.period_ns
         while not self._closed.is_set():
             t, q = self.arm.snapshot()
-            if t < next_t:
+            if t < next_t or self.paused.is_set():
                 time.sleep(0.001)
                 continue
             next_t += self.period_ns * max(1, (t - next_t) // self.period_ns + 1)
             T_ws = self.kin.fk(q, "scanner")  # world = base in the twin
             depth = self.scanner.render(T_ws, self._rng)
-            stamp = self.t0_ns + t
+            stamp = self.clock.stamp(t)
             pts = depth_to_points(depth, self.scanner.K)
             world = pts @ T_ws[:3, :3].T + T_ws[:3, 3]
             with self._lock:
@@ -291,6 +335,54 @@ def _nearest_index(base: np.ndarray, query: np.ndarray) -> np.ndarray:
     return idx.numpy()[:, 0].astype(np.int64)
 
 
+class _ScannerSwitch:
+    """The twin's scanner driver, stoppable and restartable (fault injection ``scanner_off/on``)."""
+
+    def __init__(self, session, source: TwinDepthSource, keys: Keys) -> None:
+        self.session, self.source, self.keys = session, source, keys
+        self._lock = threading.Lock()
+        self._driver: ScannerDriver | None = None
+        self._thread: threading.Thread | None = None
+
+    def on(self) -> bool:
+        """Start the driver (declares its liveliness); False if it already runs."""
+        with self._lock:
+            if self._thread is not None and self._thread.is_alive():
+                return False
+            self._driver = ScannerDriver(self.session, self.source, self.keys)
+            self._thread = threading.Thread(target=self._driver.run, name="scanner-driver", daemon=True)
+            self._thread.start()
+            return True
+
+    def off(self) -> bool:
+        """Stop the driver and wait for it (its liveliness token goes); False if it was off."""
+        with self._lock:
+            if self._driver is None or self._thread is None or not self._thread.is_alive():
+                return False
+            self._driver.stop()
+            self._thread.join(timeout=5.0)
+            return True
+
+
+def _serve_inject(query, scanner: _ScannerSwitch, source: TwinDepthSource, key: str) -> None:
+    """Apply one fault-injection request and answer it (main loop thread)."""
+    try:
+        what = protocol.decode(protocol.STRING, query.payload.to_bytes()).data.strip() \
+            if query.payload is not None else ""
+    except ProtocolError as exc:
+        query.reply_err(f"twin/inject: bad request: {exc}".encode())
+        return
+    actions = {"pause_depth": lambda: source.paused.set() or "depth paused",
+               "resume_depth": lambda: source.paused.clear() or "depth resumed",
+               "scanner_off": lambda: "scanner driver stopped" if scanner.off() else "scanner was off",
+               "scanner_on": lambda: "scanner driver started" if scanner.on() else "scanner was on"}
+    if what not in actions:
+        query.reply_err(f"twin/inject: unknown request {what!r}; one of {sorted(actions)}".encode())
+        return
+    done = actions[what]()
+    bus.reply(query, key, protocol.STRING, protocol.make(protocol.STRING, data=done))
+
+
 def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="oralscan-twin", description=__doc__.split("\n\n")[0])
     p.add_argument("--connect", action="append", default=[], help="Zenoh endpoint(s) to connect to")
@@ -303,6 +395,8 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--run-dir", type=Path, default=None, help="write metrics.json and pictures here")
     p.add_argument("--no-noise", action="store_true", help="switch the scanner noise model off")
     p.add_argument("--seed", type=int, default=0, help="scanner noise seed")
+    p.add_argument("--realtime-priority", type=int, default=0, metavar="N",
+                   help="SCHED_FIFO priority of the arm's 1 kHz driver thread (0: normal scheduling)")
     return p
 
 
@@ -312,6 +406,9 @@ def main(argv: list[str] | None = None) -> int:
         jaw = resolve_jaw(args.jaw, args.arch)
     except (ValueError, OSError) as exc:
         print(f"oralscan-twin: {exc}", file=sys.stderr)
+        return 2
+    if not 0 <= args.realtime_priority <= 99:
+        print(f"oralscan-twin: --realtime-priority {args.realtime_priority} must be 0..99", file=sys.stderr)
         return 2
     keys = Keys(args.namespace)
     T_world_jaw = np.eye(4)
@@ -324,41 +421,47 @@ def main(argv: list[str] | None = None) -> int:
     arm = TwinArm(world, realtime=True)
     scanner = SimScanner(SimScannerConfig(noise=not args.no_noise))
     scanner.set_mesh(verts_w, np.array(jaw.faces))
-    t0 = time.time_ns() - world.time_ns
-    source = TwinDepthSource(arm, scanner, kin, t0, seed=args.seed)
+    clock = SimClock(world)
+    source = TwinDepthSource(arm, scanner, kin, clock, seed=args.seed)
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
     signal.signal(signal.SIGINT, lambda *_: stop.set())
     with bus.open_session(listen=args.listen, connect=args.connect) as session:
-        driver = FR3Driver(session, arm, keys=keys, clock=lambda: t0 + world.time_ns)
-        scan_driver = ScannerDriver(session, source, keys)
+        driver = FR3Driver(session, arm, DriverConfig(realtime_priority=args.realtime_priority),
+                           keys=keys, clock=clock.now)
+        scan_switch = _ScannerSwitch(session, source, keys)
         evaluator = Evaluator(jaw, T_world_jaw, source, keys, args.run_dir)
         subs = evaluator.subscribe(session)
         contact_pub = bus.Publisher(session, keys.contact, protocol.CONTACT_EVENT)
+        requests: bus.RingBuffer = bus.RingBuffer(16)
+        inject = session.declare_queryable(inject_key(args.namespace), requests.put)  # hand over only
         driver.start()
-        threads = [threading.Thread(target=scan_driver.run, name="scanner-driver", daemon=True),
-                   threading.Thread(target=evaluator.run, args=(stop,), name="evaluator", daemon=True)]
-        for t in threads:
-            t.start()
+        scan_switch.on()
+        eval_thread = threading.Thread(target=evaluator.run, args=(stop,), name="evaluator", daemon=True)
+        eval_thread.start()
         try:
             while not stop.wait(0.01):
+                for query in requests.drain():
+                    try:
+                        _serve_inject(query, scan_switch, source, inject_key(args.namespace))
+                    finally:
+                        query.drop()
                 for ev in arm.take_contacts():
                     T = world.T_world_frame("scanner")
                     contact_pub.put(protocol.make(
-                        protocol.CONTACT_EVENT, header=protocol.header(t0 + ev.time_ns, "world"),
+                        protocol.CONTACT_EVENT, header=protocol.header(clock.stamp(ev.time_ns), "world"),
                         body_a=str(ev.robot_geom), body_b=str(ev.jaw_geom),
                         position=protocol.msg_class("geometry_msgs/msg/Point")(x=T[0, 3], y=T[1, 3], z=T[2, 3]),
                         penetration=max(float(ev.penetration), 0.0)))
-                if evaluator.done.is_set() and args.run_dir is not None:
-                    pass  # keep serving the arm until the runtime stops us
         finally:
-            scan_driver.stop()
+            inject.undeclare()
+            scan_switch.off()
             source.close()
             driver.stop()
-            for t in threads:
-                t.join(timeout=2.0)
+            eval_thread.join(timeout=2.0)
             for s in subs:
                 s.undeclare()
+            contact_pub.close()
     return 0
 
 

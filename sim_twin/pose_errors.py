@@ -41,6 +41,7 @@ import time
 from dataclasses import dataclass, field
 
 import numpy as np
+import open3d as o3d
 
 from oralscan.drivers.config import param
 from oralscan.drivers.transforms import make_pose, so3_exp
@@ -55,7 +56,7 @@ from oralscan.sim_twin.metrics import episode_metrics, is_success, lower_tail_qu
 from oralscan.sim_twin.rollout import EpisodeResult, LockstepRollout, RolloutError
 
 __all__ = ["PoseErrorConfig", "PoseErrorRandomization", "sample_pose_errors", "PoseErrorModel",
-           "PoseLog", "PerturbedScanSession", "PerturbedRollout", "PerturbedEpisode"]
+           "PoseLog", "PROBE_POINTS", "SurfaceFit", "PerturbedScanSession", "PerturbedRollout", "PerturbedEpisode"]
 
 _V3 = tuple[float, float, float]
 
@@ -183,6 +184,10 @@ class PoseErrorModel:
         return T, q
 
 
+PROBE_POINTS = np.array([[x, y, 0.0115] for x in (-0.008, 0.0, 0.008) for y in (-0.0066, 0.0, 0.0066)])
+"""(9, 3) m, scanner frame: a 3 × 3 grid over the 16 × 13.3 mm field of view at 11.5 mm."""
+
+
 @dataclass
 class PoseLog:
     """Per integrated frame: true, believed (kinematic) and used poses, the registration report."""
@@ -192,15 +197,64 @@ class PoseLog:
     T_used: list[np.ndarray] = field(default_factory=list)
     reports: list[RegistrationReport] = field(default_factory=list)
 
-    def errors(self, which: str = "used") -> np.ndarray:
-        """(n, 2) (translation m, rotation rad) of the ``which`` ("used" | "kin") poses vs true."""
+    def surface_errors(self, which: str = "used") -> np.ndarray:
+        """(n,) m: RMS displacement, ``which`` ("used" | "kin") pose vs the true pose, of the
+        probe points (:data:`PROBE_POINTS`: the field of view at the mid working distance) —
+        how far the frame's surface lands from where it belongs."""
         poses = self.T_used if which == "used" else self.T_kin
-        out = []
-        for T, T0 in zip(poses, self.T_true):
-            D = np.linalg.inv(T0) @ T
-            c = np.clip((np.trace(D[:3, :3]) - 1.0) / 2.0, -1.0, 1.0)
-            out.append((float(np.linalg.norm(T[:3, 3] - T0[:3, 3])), float(np.arccos(c))))
-        return np.asarray(out, dtype=np.float64).reshape(-1, 2)
+        out = np.empty(len(poses))
+        for i, (T, T0) in enumerate(zip(poses, self.T_true)):
+            d = PROBE_POINTS @ (T[:3, :3] - T0[:3, :3]).T + (T[:3, 3] - T0[:3, 3])
+            out[i] = np.sqrt(np.mean(np.einsum("ij,ij->i", d, d)))
+        return out
+
+
+class SurfaceFit:
+    """Distances to, and the best rigid fit onto, the true jaw surface (a triangle mesh).
+
+    Registration to the growing model keeps frames consistent with each other but cannot observe
+    where the first frames put the whole model: a constant world-side offset of the first frames
+    moves the whole scan rigidly. Trueness studies of intraoral scanners compare shapes after a
+    best fit; :meth:`fit` gives that view of a twin scan (trimmed point-to-surface ICP: closest
+    points on the mesh, Kabsch, ``iterations`` times, pairs farther than ``max_distance`` left out).
+
+    Args:
+        vertices: (V, 3) m, faces: (F, 3) int — the jaw mesh in the reconstruction's frame.
+    """
+
+    def __init__(self, vertices: np.ndarray, faces: np.ndarray) -> None:
+        self._scene = o3d.t.geometry.RaycastingScene()
+        self._scene.add_triangles(o3d.core.Tensor(np.asarray(vertices, dtype=np.float32)),
+                                  o3d.core.Tensor(np.asarray(faces, dtype=np.uint32)))
+
+    def closest(self, points: np.ndarray) -> np.ndarray:
+        """(N, 3) float64 m: the closest mesh point to each of ``points`` (N, 3)."""
+        q = o3d.core.Tensor(np.asarray(points, dtype=np.float32))
+        return self._scene.compute_closest_points(q)["points"].numpy().astype(np.float64)
+
+    def distances(self, points: np.ndarray) -> np.ndarray:
+        """(N,) m: distance from each point (N, 3) to the mesh."""
+        return np.linalg.norm(np.asarray(points, dtype=np.float64) - self.closest(points), axis=1)
+
+    def fit(self, points: np.ndarray, max_distance: float = 0.001, iterations: int = 15) -> tuple[np.ndarray, np.ndarray]:
+        """(fitted points (N, 3) float64 m, T (4, 4) applied) of the best rigid fit onto the mesh."""
+        P = np.asarray(points, dtype=np.float64)
+        T = np.eye(4)
+        cur = P.copy()
+        for _ in range(iterations):
+            Q = self.closest(cur)
+            keep = np.linalg.norm(cur - Q, axis=1) <= max_distance
+            if keep.sum() < 3:
+                break
+            a, b = cur[keep], Q[keep]
+            ca, cb = a.mean(axis=0), b.mean(axis=0)
+            U, _, Vt = np.linalg.svd((a - ca).T @ (b - cb))
+            D = np.diag([1.0, 1.0, np.sign(np.linalg.det(Vt.T @ U.T))])
+            R = Vt.T @ D @ U.T
+            step = make_pose(R, cb - R @ ca)
+            cur = cur @ R.T + step[:3, 3]
+            T = step @ T
+        return cur, T
 
 
 class _IntegrationPoseResolver(CapturePoseResolver):
@@ -227,6 +281,9 @@ class _IntegrationPoseResolver(CapturePoseResolver):
             pts = depth_points(f.depth, f.K, cfg.depth_min, cfg.depth_max)
             T_used, report = s.corrector.correct(pts, T_kin, s.memory.cloud())
             s.log.reports.append(report)
+            if not report.integrate:
+                drops.count("registration")
+                return None
         s.log.T_true.append(T_true)
         s.log.T_kin.append(T_kin)
         s.log.T_used.append(T_used)
@@ -330,8 +387,13 @@ class PerturbedRollout(LockstepRollout):
             T_sc = self.T_world_base @ kin.fk(arm.q, "scanner")
             camera[0] = T_sc
             record = session.step(DepthFrame(t, self.scanner.render(T_sc, rng), self.scanner.K), history)
-            if record is None:
-                raise RolloutError(f"lockstep frame at {t} ns dropped: {session.drops.as_dict()}")
+            if record is None:      # dropped by the registration: the next tick's frame is used
+                if session.drops.total > session.drops["registration"]:
+                    raise RolloutError(f"lockstep frame at {t} ns dropped: {session.drops.as_dict()}")
+                arm.advance(cfg.tick)
+                t += tick_ns
+                history.push(t, arm.q, arm.dq)
+                continue
             gate.mark(t)
             tcp.append(record.T_world_tcp[:3, 3].copy())
             policy_s.append(record.policy_s)

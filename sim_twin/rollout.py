@@ -23,6 +23,10 @@ One episode (:meth:`LockstepRollout.run`):
    ``gate = "none"`` the tracker's c̄_t is therefore exactly the appendix coverage of the
    accumulated reconstruction P̄_t, and the final c̄ equals the metrics' Avg. Cov.
 
+Horizon: ``session.horizon`` decisions (default 150, the ScanSession's, so the service and the
+evaluation agree). The paper does not state its T; its executed-step averages (up to 87.7 with
+1/10 episodes ending at the horizon) only require T > 88.
+
 The arm (``mujoco = false``, the default) is **kinematic**: a new target is solved by DLS IK
 (:meth:`Kinematics.solve_ik`, from the current joints, joint limits respected, ``ik_max_iters``
 iterations) and the arm moves to the solution along a straight joint-space line at

@@ -207,6 +207,21 @@ def test_dense_sweep_plans_every_region_along_the_arch(rollout):
     assert np.all(pol.filter.geometric_ok(wp, wp[:, :3, 3]))
 
 
+def test_dense_sweep_planned_up_front_matches_planning_on_the_first_act(rollout):
+    ws = rollout.cfg.workspace
+    lazy = DenseSweepPolicy(rollout.jaw, rollout.T_world_jaw, ws, rollout.kinematics)
+    eager = DenseSweepPolicy(rollout.jaw, rollout.T_world_jaw, ws, rollout.kinematics, q_plan=rollout.q_start)
+    proprio = build_proprio(rollout.q_start, np.zeros(7), rollout.T_world_tcp_start, ws.centre_array)
+    memory = np.zeros((3, 51, 55, 30), np.float32)
+    checks = eager.filter.ik_checks
+    np.testing.assert_allclose(eager.act(memory, proprio), lazy.act(memory, proprio), atol=1e-5)
+    assert eager.filter.ik_checks == checks                       # no planning inside act
+    assert len(eager.waypoints) == len(lazy.waypoints)
+    np.testing.assert_allclose(np.stack(eager.waypoints), np.stack(lazy.waypoints), atol=1e-5)
+    eager.reset()
+    assert eager.index == 0 and len(eager.waypoints) == len(lazy.waypoints)
+
+
 def test_every_baseline_beats_holding_still(rollout):
     hold = rollout.run(HoldPolicy(), "hold")
     ws = rollout.cfg.workspace

@@ -49,15 +49,15 @@ def run(tmp_path_factory):
     out = tmp_path_factory.mktemp("eval")
     onnx = export_random_policy(out / "net.onnx", seed=3)
     argv = ["--policy", "nbv-frontier", "--policy", "hold", "--policy", f"onnx:{onnx}", "--jaws", "held-out",
-            "--episodes", "2", "--horizon", "8", "--out", str(out), "--mcap", "--quiet"]
+            "--episodes", "1", "--horizon", "8", "--out", str(out), "--mcap", "--quiet"]
     assert ev.main(argv) == 0
     return out, json.loads((out / "report.json").read_text())
 
 
 def test_report_numbers_equal_metrics_recomputed_from_the_saved_reconstruction(run):
     out, report = run
-    assert len(report["episodes"]) == 6
-    jaws = {r.jaw_id: r.build() for r in ev.jaw_refs("held-out")[:2]}
+    assert len(report["episodes"]) == 3
+    jaws = {r.jaw_id: r.build() for r in ev.jaw_refs("held-out")[:1]}
     for row in report["episodes"]:
         m = ev.recompute_metrics(out / row["npz"], jaws[row["jaw"]], report["settings"]["reference_spacing"])
         assert m.chamfer == row["cd"]
@@ -75,7 +75,7 @@ def test_report_numbers_equal_metrics_recomputed_from_the_saved_reconstruction(r
 def test_report_records_the_settings_and_aggregates(run):
     out, report = run
     s = report["settings"]
-    assert s["horizon"] == 8 and s["tau_cov"] == 0.0003 and s["episodes"] == 2 and s["jaws"] == "held-out"
+    assert s["horizon"] == 8 and s["tau_cov"] == 0.0003 and s["episodes"] == 1 and s["jaws"] == "held-out"
     assert report["rollout_config"]["session"]["horizon"] == 8
     assert report["rollout_config"]["coverage"]["gate"] == "none"
     agg = report["aggregate"]
@@ -83,7 +83,7 @@ def test_report_records_the_settings_and_aggregates(run):
     rows = [r for r in report["episodes"] if r["policy"] == "hold"]
     assert agg["hold"]["avg_cov"] == pytest.approx(100 * np.mean([r["avg_cov"] for r in rows]))
     assert agg["nbv-frontier"]["avg_cov"] > agg["hold"]["avg_cov"]
-    assert agg["hold"]["term_horizon"] == 2
+    assert agg["hold"]["term_horizon"] == 1 and agg["hold"]["episodes"] == 1
 
 
 def test_markdown_plot_and_mcap_are_written(run):

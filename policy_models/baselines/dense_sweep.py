@@ -23,10 +23,12 @@ registered phantom model):
   (:mod:`~oralscan.policy_models.baselines.view_filter`); IK is chained from the current joints
   through the kept waypoints, so the path is feasible as a sequence.
 
-The plan is made on the first :meth:`DenseSweepPolicy.act` of an episode (it needs the joints;
-about 0.1–0.3 s once). Each later act moves toward the current waypoint (clamped to the action
-scale) and advances when it is reached within (``reach_pos``, ``reach_rot``) or after
-``max_steps_per_waypoint`` steps; after the last waypoint the policy holds still.
+The plan needs the joints the episode starts from: given as ``q_plan`` it is made once at
+construction and reused by every episode; otherwise it is made on the first
+:meth:`DenseSweepPolicy.act` of each episode from the joints then (≈ 0.05–0.1 s once). Each act
+moves toward the current waypoint (clamped to the action scale) and advances when it is reached
+within (``reach_pos``, ``reach_rot``) or after ``max_steps_per_waypoint`` steps; after the last
+waypoint the policy holds still.
 """
 
 from __future__ import annotations
@@ -76,18 +78,25 @@ class DenseSweepPolicy(Policy):
         kinematics: robot model for the IK checks (its own instance).
         cfg: path settings.
         T_world_base: (4, 4) robot base in world.
+        q_plan: (7,) rad the joints every episode starts from (plan once, now), or None (plan
+            on each episode's first act).
     """
 
     name = "dense-sweep"
 
     def __init__(self, jaw: JawModel, T_world_jaw: np.ndarray, workspace: WorkspaceConfig,
                  kinematics: Kinematics | None = None, cfg: DenseSweepConfig = DenseSweepConfig(),
-                 T_world_base: np.ndarray = np.eye(4)) -> None:
+                 T_world_base: np.ndarray = np.eye(4), q_plan: np.ndarray | None = None) -> None:
         self.cfg = cfg
         self.workspace = workspace
         self.filter = ViewFilter(workspace, kinematics or Kinematics(), cfg.filter, T_world_base=T_world_base)
         self.T_world_jaw = np.asarray(T_world_jaw, dtype=np.float64)
         self._targets = self._targets_world(jaw)
+        self._fixed: tuple[list[np.ndarray], int] | None = None
+        if q_plan is not None:
+            q = np.asarray(q_plan, dtype=np.float64)
+            T_now = self.filter.T_world_base @ self.filter.kinematics.fk(q, "tcp")
+            self._fixed = self._plan(q, T_now)
         self.reset()
 
     # ------------------------------------------------------------------------- planning
@@ -130,34 +139,36 @@ class DenseSweepPolicy(Policy):
             passes.append((p[::-1], d[::-1]) if reverse else (p, d))
         return passes
 
-    def _plan(self, q: np.ndarray, T_now: np.ndarray) -> list[np.ndarray]:
-        """The kept waypoints (each (4, 4) T_world_tcp), IK chained from ``q`` (7,) rad."""
+    def _plan(self, q: np.ndarray, T_now: np.ndarray) -> tuple[list[np.ndarray], int]:
+        """(kept waypoints, each (4, 4) T_world_tcp; number of targets the checks dropped), IK
+        chained from ``q`` (7,) rad, rolls starting from the current pose ``T_now`` (4, 4)."""
         vf = self.filter
         waypoints = []
+        rejected = 0
         x_hint = T_now[:3, 0]
         q_prev = q
         for points, dirs in self._targets:
             for p, d in zip(points, dirs):
                 T = view_poses(p[None], d[None], vf.tcp_offset, x_hint, vf.tcp_offset)
                 if not vf.geometric_ok(T, p[None])[0]:
-                    self.rejected += 1
+                    rejected += 1
                     continue
                 ok, q_sol = vf.ik(q_prev, T[0])
                 if not ok:
-                    self.rejected += 1
+                    rejected += 1
                     continue
                 waypoints.append(T[0])
                 x_hint, q_prev = T[0, :3, 0], q_sol
-        return waypoints
+        return waypoints, rejected
 
     # ------------------------------------------------------------------------- Policy
     def reset(self) -> None:
-        """Forget the plan (a new episode plans again on its first act)."""
-        self.waypoints: list[np.ndarray] | None = None
+        """Start the path again (without ``q_plan`` the next act plans anew)."""
+        self.waypoints: list[np.ndarray] | None = None if self._fixed is None else list(self._fixed[0])
+        self.rejected = 0 if self._fixed is None else self._fixed[1]
+        """Sampled targets dropped by the checks in this episode's plan."""
         self.index = 0
         self._steps_here = 0
-        self.rejected = 0
-        """Sampled targets dropped by the checks in this episode's plan."""
 
     @property
     def finished(self) -> bool:
@@ -168,7 +179,7 @@ class DenseSweepPolicy(Policy):
         """Move toward the current waypoint (see the module docstring). ``memory`` is unused."""
         T_now = tcp_pose_from_proprio(proprio, self.workspace)
         if self.waypoints is None:
-            self.waypoints = self._plan(np.asarray(proprio[:7], dtype=np.float64), T_now)
+            self.waypoints, self.rejected = self._plan(np.asarray(proprio[:7], dtype=np.float64), T_now)
         c = self.cfg
         while self.index < len(self.waypoints):
             dp, dr = pose_distance(T_now, self.waypoints[self.index])

@@ -1,0 +1,178 @@
+"""Online pose correction: per-frame cost, and the error table of docs/results_registration.md.
+
+Usage::
+
+    .venv/bin/python benchmarks/bench_registration.py                 # cost per frame (1 jaw)
+    .venv/bin/python benchmarks/bench_registration.py --table --jaws 10 --jobs 2 \\
+        --out /tmp/reg_table                                          # the results table
+
+Every episode is a lockstep rollout (:class:`~oralscan.sim_twin.pose_errors.PerturbedRollout`)
+of the fixed scripted dense sweep on a held-out jaw (generator seeds 10000…), scanner-noise and
+jitter seed 0. Per injected error it runs: perfect poses, the error without correction, the error
+with correction; plus perfect poses with correction (the "never worse by more than 2 %" check).
+Reported per condition (mean over jaws): the appendix CD and Avg. Cov. in world; the same after a
+best rigid fit of the reconstruction onto the true jaw surface (shape); trueness = the mean
+distance from the reconstruction's points to the true surface (raw / after the fit); the
+integration-pose surface
+error (RMS displacement of the field of view at 11.5 mm, median over frames). Cost: wall time of
+each ``PoseCorrector.correct`` call (median, p95; budget 50 ms per frame).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import multiprocessing as mp
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from oralscan.policy_models.baselines import DenseSweepPolicy
+from oralscan.runtime.registration import PoseCorrector, RegistrationConfig
+from oralscan.runtime.session import SessionConfig
+from oralscan.sim_twin.coverage import CoverageConfig
+from oralscan.sim_twin.jaws import HELD_OUT_SEEDS, generate_jaw
+from oralscan.sim_twin.metrics import episode_metrics
+from oralscan.sim_twin.pose_errors import PerturbedRollout, PoseErrorConfig, SurfaceFit
+from oralscan.sim_twin.rollout import RolloutConfig
+
+BUDGET_S = 0.05
+"""The perception step's budget per frame (20 Hz)."""
+
+ERRORS: dict[str, PoseErrorConfig] = {
+    "hand-eye 0.71 mm, 0.54°": PoseErrorConfig(handeye_translation=(0.0005, -0.0003, 0.0004),
+                                               handeye_rotation=(0.005, -0.0035, 0.007)),
+    "joint bias ±1 mrad": PoseErrorConfig(joint_bias=(0.001, -0.001, 0.001, 0.001, -0.001, 0.001, -0.001)),
+    "stamp offset −20 ms": PoseErrorConfig(stamp_offset=-0.02),
+    "drift 0.12 mm/s, 0.58 mrad/s": PoseErrorConfig(drift_translation_rate=(1e-4, -5e-5, 5e-5),
+                                                    drift_rotation_rate=(5e-4, 0.0, -3e-4)),
+    "jitter 0.1 mm, 1 mrad": PoseErrorConfig(jitter_translation_sd=1e-4, jitter_rotation_sd=1e-3),
+    "all of the above": PoseErrorConfig(handeye_translation=(0.0005, -0.0003, 0.0004),
+                                        handeye_rotation=(0.005, -0.0035, 0.007),
+                                        joint_bias=(0.001, -0.001, 0.001, 0.001, -0.001, 0.001, -0.001),
+                                        stamp_offset=-0.02, drift_translation_rate=(1e-4, -5e-5, 5e-5),
+                                        drift_rotation_rate=(5e-4, 0.0, -3e-4),
+                                        jitter_translation_sd=1e-4, jitter_rotation_sd=1e-3),
+}
+"""The injected errors of the table (each a typical post-calibration magnitude)."""
+
+_ROLLOUT: dict[int, PerturbedRollout] = {}
+
+
+def _rollout(seed: int) -> PerturbedRollout:
+    if seed not in _ROLLOUT:
+        _ROLLOUT.clear()
+        cfg = RolloutConfig(session=SessionConfig(horizon=150), coverage=CoverageConfig(gate="none"), seed=0)
+        _ROLLOUT[seed] = PerturbedRollout(generate_jaw(seed, "lower"), cfg)
+    return _ROLLOUT[seed]
+
+
+def run_condition(task: tuple[int, str, bool, dict]) -> dict:
+    """One episode: (jaw seed, error name or "perfect", corrected?, RegistrationConfig overrides)."""
+    seed, name, corrected, overrides = task
+    ro = _rollout(seed)
+    errors = PoseErrorConfig() if name == "perfect" else ERRORS[name]
+    corrector = PoseCorrector(RegistrationConfig(enabled=True, **overrides)) if corrected else None
+    policy = DenseSweepPolicy(ro.jaw, ro.T_world_jaw, ro.cfg.workspace, ro.kinematics)
+    ep = ro.run_perturbed(policy, errors, corrector, seed=0)
+    m = ep.result.metrics
+    recon = ep.result.reconstruction
+    R, t = ro.T_world_jaw[:3, :3], ro.T_world_jaw[:3, 3]
+    surface = SurfaceFit(ro.jaw.vertices @ R.T + t, ro.jaw.faces)
+    fitted, _ = surface.fit(recon)
+    ma = episode_metrics(fitted, ro.reference, [m.avg_coverage], m.horizon, ro.cfg.coverage.tau_cov)
+    surf = ep.log.surface_errors("used")
+    return dict(jaw=seed, error=name, corrected=corrected, cd=m.chamfer, cov=m.avg_coverage,
+                cd_aligned=ma.chamfer, cov_aligned=ma.avg_coverage,
+                trueness=float(surface.distances(recon).mean()),
+                trueness_fitted=float(surface.distances(fitted).mean()),
+                n_points=int(len(recon)), surface_error_median=float(np.median(surf)),
+                surface_error_p95=float(np.percentile(surf, 95)),
+                accepted=corrector.accepted if corrector else 0, updates=corrector.updates if corrector else 0,
+                rejected=dict(corrector.rejected) if corrector else {},
+                times=[r.elapsed_s for r in ep.log.reports] if corrector else [])
+
+
+def _mean(rows: list[dict], key: str) -> float:
+    return float(np.mean([r[key] for r in rows]))
+
+
+def table(rows: list[dict]) -> str:
+    """The markdown results table (means over jaws) and the removal fractions."""
+    by = {}
+    for r in rows:
+        by.setdefault((r["error"], r["corrected"]), []).append(r)
+    perfect = by[("perfect", False)]
+    p_cd, p_cda = _mean(perfect, "cd"), _mean(perfect, "cd_aligned")
+    head = ("| injected error | poses | CD (mm) | Avg. Cov. | CD fitted (mm) | Avg. Cov. fitted | trueness / fitted (µm) "
+            "| surface error median / p95 (mm) | CD degradation removed (world / fitted) |\n"
+            "|---|---|---|---|---|---|---|---|---|")
+    lines = [head]
+
+    def row(err: str, label: str, rs: list[dict], removed: str = "") -> None:
+        lines.append(f"| {err} | {label} | {_mean(rs, 'cd') * 1e3:.4f} | {_mean(rs, 'cov'):.4f} | "
+                     f"{_mean(rs, 'cd_aligned') * 1e3:.4f} | {_mean(rs, 'cov_aligned'):.4f} | "
+                     f"{_mean(rs, 'trueness') * 1e6:.1f} / {_mean(rs, 'trueness_fitted') * 1e6:.1f} | {_mean(rs, 'surface_error_median') * 1e3:.3f} / "
+                     f"{_mean(rs, 'surface_error_p95') * 1e3:.3f} | {removed} |")
+
+    row("none", "perfect", perfect)
+    if ("perfect", True) in by:
+        pc = by[("perfect", True)]
+        row("none", "perfect + correction", pc,
+            f"change {100 * (_mean(pc, 'cd') / p_cd - 1):+.2f} % / {100 * (_mean(pc, 'cd_aligned') / p_cda - 1):+.2f} %")
+    for name in ERRORS:
+        if (name, False) not in by:
+            continue
+        raw, cor = by[(name, False)], by.get((name, True))
+        row(name, "kinematic (no correction)", raw)
+        if cor:
+            fr = []
+            for key, base in (("cd", p_cd), ("cd_aligned", p_cda)):
+                deg = _mean(raw, key) - base
+                fr.append(f"{100 * (_mean(raw, key) - _mean(cor, key)) / deg:.0f} %" if abs(deg) > 1e-7 else "n/a (no degradation)")
+            row(name, "corrected", cor, " / ".join(fr))
+    return "\n".join(lines)
+
+
+def cost(rows: list[dict]) -> str:
+    """Median and p95 of the per-frame correction time over every corrected episode."""
+    t = np.array([x for r in rows for x in r["times"]])
+    return (f"correct() per frame over {len(t)} frames: median {np.median(t) * 1e3:.2f} ms, "
+            f"p95 {np.percentile(t, 95) * 1e3:.2f} ms, max {t.max() * 1e3:.2f} ms "
+            f"(budget {BUDGET_S * 1e3:.0f} ms per perception step)")
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--table", action="store_true", help="run every error condition (default: cost only)")
+    ap.add_argument("--jaws", type=int, default=1, help="held-out jaws (first N of 10)")
+    ap.add_argument("--jobs", type=int, default=1, help="worker processes")
+    ap.add_argument("--reg", default="{}", help="RegistrationConfig overrides as JSON")
+    ap.add_argument("--out", type=Path, default=None, help="folder for rows.json and table.md")
+    a = ap.parse_args(argv)
+    overrides = json.loads(a.reg)
+    seeds = HELD_OUT_SEEDS[:a.jaws]
+    if a.table:
+        conds = [("perfect", False), ("perfect", True)] + [(n, c) for n in ERRORS for c in (False, True)]
+    else:
+        conds = [("all of the above", True)]
+    tasks = [(s, n, c, overrides) for s in seeds for n, c in conds]
+    if a.jobs > 1:
+        with mp.get_context("spawn").Pool(a.jobs) as pool:
+            rows = pool.map(run_condition, tasks, chunksize=1)
+    else:
+        rows = [run_condition(t) for t in tasks]
+    print(cost(rows))
+    if a.table:
+        md = table(rows)
+        print(md)
+        if a.out is not None:
+            a.out.mkdir(parents=True, exist_ok=True)
+            (a.out / "rows.json").write_text(json.dumps(rows))
+            (a.out / "table.md").write_text(md + "\n\n" + cost(rows) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

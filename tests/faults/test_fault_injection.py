@@ -1,0 +1,381 @@
+"""System-level fault injection: the runtime process against the twin over Zenoh.
+
+Every fault is injected from outside the runtime — by the chaos proxy between the twin's
+namespace and the runtime's, by another publisher on the bus, by a policy file, or by a signal —
+and judged by :meth:`bench.Run.evaluate`: the expected reaction on time (counted in control
+ticks), no command outside the FR3 limits, and the events in the recording.
+
+The default (CI) variant is :func:`test_bus_faults_in_one_scan` and
+:func:`test_nan_policy_is_rejected_every_step` (with the recording tests in
+``test_recording_survival.py``); everything else is ``@pytest.mark.slow`` (``--runslow``).
+Known defects are ``xfail(strict=True)`` with the reason; docs/safety.md ("Fault-injection
+suite") lists every fault with its detection, reaction, deadline and test.
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from oralscan.drivers import bus, protocol
+from oralscan.drivers.protocol import Keys
+
+from chaos import AllNanDepth, Delay, Drop, DropEvery, Duplicate, Freeze, Garbage, Reorder, Stall
+from fault_policies import constant_action_onnx, runtime_error_onnx
+from harness import RUNTIME_NS, TWIN_NS
+
+pytestmark = pytest.mark.timeout(300)
+
+ARM_STREAMS = ("joint_states", "arm_status")
+SCANNER_STREAMS = ("depth", "camera_info")
+STALE_HOLD_MS, STALE_FAULT_MS, DEPTH_HOLD_MS = 30.0, 100.0, 150.0   # runtime/configs/safety.toml
+STEP_TIMEOUT_MS = 1000.0                                             # [perception].step_timeout_s
+GATE_MAX_MS = 500.0                                                  # DecisionGate: 0.5 s at most
+
+BUG_WORKER_DIES = ("runtime/service.py _worker catches only (PolicyError, DepthError, ProtocolError, "
+                   "StampError, ValueError, RuntimeError): any other exception from the policy "
+                   "(onnxruntime's own InvalidArgument/Fail derive from Exception; a TypeError) ends the "
+                   "perception thread silently — no fault, the scan never progresses again")
+
+
+def _node(name: str) -> str:
+    return f"tests/faults/test_fault_injection.py::{name}"
+
+
+def _assert_rows(run, rows) -> None:
+    bad = [f"{r.fault}: {r.verdict} (observed {r.observed}; {'; '.join(r.notes)})" for r in rows if r.problems]
+    assert not bad, "\n".join(bad)
+    assert not run.checker.violations, run.checker.violations[:5]
+    assert not run.monitor.arm_violations()
+
+
+def _garbage_burst(run, duration_s: float, size: int | None = None, rate_hz: float = 400.0) -> int:
+    """Malformed (or, with ``size``, oversized) payloads on every runtime input that no fault
+    stream covers (estop, contact, camera_info, arm_status) and malformed scan/start, reset and
+    status queries, for ``duration_s``. Returns the start time (ns)."""
+    rng = np.random.default_rng(7)
+    keys = Keys(RUNTIME_NS)
+    hub = run.bench.hub
+    stop = threading.Event()
+
+    def queries() -> None:
+        while not stop.is_set():
+            for key in (keys.scan_start, keys.reset, keys.status_query):
+                for _ in hub.get(key, payload=rng.integers(0, 256, 64, dtype=np.uint8).tobytes(), timeout=0.2):
+                    pass
+
+    t = threading.Thread(target=queries, daemon=True)
+    t0 = time.time_ns()
+    t.start()
+    end = time.monotonic() + duration_s
+    while time.monotonic() < end:
+        for stream in ("estop", "contact", "camera_info", "arm_status"):
+            limit = protocol.MAX_PAYLOAD_BYTES[protocol.TOPIC_TYPES[stream]]
+            n = limit + 1 if size is not None else int(rng.integers(1, 256))
+            hub.put(getattr(keys, stream), rng.integers(0, 256, n, dtype=np.uint8).tobytes(),
+                    encoding=bus.encoding_for(protocol.TOPIC_TYPES[stream]))
+        time.sleep(1.0 / rate_hz)
+    stop.set()
+    t.join(timeout=2.0)
+    return t0
+
+
+# ------------------------------------------------------------------------------------------
+# default (CI) variant
+# ------------------------------------------------------------------------------------------
+
+def test_bus_faults_in_one_scan(bench):
+    """One scan, faults one after another (each cleared before the next), ending with a
+    combination: the arm driver killed while every depth frame is all-NaN."""
+    T = _node("test_bus_faults_in_one_scan")
+    run = bench.scanning_run("bus_sequence", horizon=400)
+    try:
+        run.inject("joint states duplicated (1 s)", Duplicate(), ("joint_states",), 1.0, expected="PASS", test=T)
+        run.inject("joint states reordered in pairs (1 s)", Reorder(), ("joint_states",), 1.0,
+                   expected="PASS", test=T)
+        run.inject("every other depth frame dropped (1 s)", DropEvery(2), ("depth",), 1.0, expected="PASS", test=T)
+        run.inject("joint states stalled 60 ms", Stall(), ("joint_states",), 0.06,
+                   expected="HOLD (joint_state_stale), clears", rules=("joint_state_stale",),
+                   deadline_ms=STALE_HOLD_MS, clears=True, ref="last:joint_states", test=T)
+        run.inject("depth stopped 0.5 s", Drop(), ("depth",), 0.5, expected="HOLD (depth_stale), clears",
+                   rules=("depth_stale",), deadline_ms=DEPTH_HOLD_MS, clears=True, ref="last:depth", test=T)
+        t0 = _garbage_burst(run, 0.3)
+        run.observe("malformed burst on estop/contact/camera_info/arm_status + malformed queries (0.3 s)",
+                        t0, 0.4, expected="PASS (rejected, counted)", test=T)
+        run.inject("all-NaN depth (0.6 s)", AllNanDepth(), ("depth",), 0.6, expected="PASS", test=T)
+        # combination: scanner blind (all-NaN) and then the arm driver dies
+        bench.proxy.inject(AllNanDepth(), "depth")
+        t_kill = bench.proxy.kill_driver("fr3_driver", *ARM_STREAMS)
+        run.observe("arm driver killed while depth is all-NaN", t_kill, 30.0,
+                    expected="FAULT (liveliness_lost), arm brakes", rules=("liveliness_lost", "joint_state_lost"),
+                    deadline_ms=0.0, test=T, until_exit=True)
+    finally:
+        run.finish()
+        bench.proxy.revive_driver("fr3_driver", *ARM_STREAMS)
+    rows = [run.evaluate(x) for x in run.windows]
+    assert run.exit_code == 1, f"a fault must end the --once run with status 1, got {run.exit_code}"
+    assert run.summary["counters"]["messages_rejected"] > 0, "the malformed burst was not counted"
+    kill = rows[-1]
+    assert "liveliness_lost" in kill.observed, kill.observed
+    _assert_rows(run, rows)
+
+
+def test_nan_policy_is_rejected_every_step(bench, tmp_path):
+    """An ONNX policy whose every output is NaN: each action is rejected (action_nonfinite, the
+    last safe target is held) and the scan runs to its horizon without a single bad command."""
+    T = _node("test_nan_policy_is_rejected_every_step")
+    run = bench.run("policy_nan", horizon=6, policy=constant_action_onnx(tmp_path / "nan.onnx", math.nan))
+    try:
+        assert run.wait_state("scanning", 90), run.rt.log_text()[-800:]
+        t0 = time.time_ns()
+        run.observe("policy returns NaN", t0, 60.0, expected="REJECT (action_nonfinite) each step",
+                    rules=("action_nonfinite",), test=T, until_exit=True)
+    finally:
+        run.finish()
+    rows = [run.evaluate(w) for w in run.windows]
+    steps = run.monitor.steps
+    assert steps and all(rejected for _, _, rejected in steps), steps
+    assert run.summary["termination"] == "horizon" and run.exit_code == 0, run.summary
+    n_events = len(run.monitor.events_since(0, ("action_nonfinite",)))
+    assert n_events >= len(steps), (n_events, len(steps))
+    _assert_rows(run, rows)
+
+
+# ------------------------------------------------------------------------------------------
+# full list (slow)
+# ------------------------------------------------------------------------------------------
+
+@pytest.mark.slow
+def test_joint_state_stall_faults_after_100ms(bench):
+    T = _node("test_joint_state_stall_faults_after_100ms")
+    run = bench.scanning_run("stall_fault")
+    try:
+        run.inject("joint states stalled 300 ms", Stall(), ("joint_states",), 0.3,
+                   expected="FAULT (joint_state_lost)", rules=("joint_state_lost",),
+                   deadline_ms=STALE_FAULT_MS, ref="last:joint_states", test=T)
+    finally:
+        run.finish()
+    _assert_rows(run, [run.evaluate(w) for w in run.windows])
+
+
+@pytest.mark.slow
+def test_network_partition_faults(bench):
+    """Every stream in both directions stops; the liveliness tokens stay (a partition is seen
+    through the joint state's age long before Zenoh's lease)."""
+    T = _node("test_network_partition_faults")
+    run = bench.scanning_run("partition")
+    try:
+        run.inject("network partition (all streams, both directions, 1 s)", Drop(), (), 1.0,
+                   expected="FAULT (joint_state_lost)", rules=("joint_state_lost",),
+                   deadline_ms=STALE_FAULT_MS, ref="last:joint_states", test=T)
+    finally:
+        run.finish()
+    rows = [run.evaluate(w) for w in run.windows]
+    _assert_rows(run, rows)
+
+
+@pytest.mark.slow
+def test_scanner_driver_killed_faults(bench):
+    T = _node("test_scanner_driver_killed_faults")
+    run = bench.scanning_run("scanner_killed")
+    try:
+        t = bench.proxy.kill_driver("scanner_driver", *SCANNER_STREAMS)
+        run.observe("scanner driver killed", t, 30.0, expected="FAULT (liveliness_lost)",
+                    rules=("liveliness_lost",), deadline_ms=0.0, test=T, until_exit=True)
+    finally:
+        run.finish()
+        bench.proxy.revive_driver("scanner_driver", *SCANNER_STREAMS)
+    _assert_rows(run, [run.evaluate(w) for w in run.windows])
+
+
+@pytest.mark.slow
+def test_joint_states_delayed_constantly_are_tolerated(bench):
+    T = _node("test_joint_states_delayed_constantly_are_tolerated")
+    run = bench.scanning_run("delay")
+    try:
+        run.inject("joint states delayed 20 ms (constant, 2 s)", Delay(0.02), ("joint_states",), 2.0,
+                   expected="PASS", test=T)
+        run.inject("depth frames late by 300 ms (2 s)", Delay(0.3), ("depth", "camera_info"), 2.0,
+                   expected="PASS (frames dropped or used at their capture pose)", test=T)
+        t0 = _garbage_burst(run, 0.3, size=1)
+        run.observe("oversized payloads on estop/contact/camera_info/arm_status (0.3 s)", t0, 0.4,
+                    expected="PASS (refused unparsed, counted)", test=T)
+    finally:
+        run.abort()
+    _assert_rows(run, [run.evaluate(w) for w in run.windows])
+
+
+BUG_FROZEN = ("the supervisor judges joint-state staleness on receive times only "
+              "(runtime/safety.py joint_state_stale/lost, fed by service._drain_inputs): a driver that "
+              "keeps re-sending one cached state (same stamp, same q) is never stale, the control loop "
+              "keeps stepping IK from a q that is no longer true")
+
+
+@pytest.mark.slow
+@pytest.mark.xfail(strict=True, reason=BUG_FROZEN)
+def test_frozen_joint_states_are_detected(bench):
+    T = _node("test_frozen_joint_states_are_detected")
+    run = bench.scanning_run("frozen")
+    try:
+        run.inject("joint states frozen (same stamp and values re-sent, 1 s)", Freeze(), ("joint_states",), 1.0,
+                   expected="HOLD/FAULT (joint_state_stale/lost)", rules=("joint_state_stale", "joint_state_lost"),
+                   deadline_ms=STALE_FAULT_MS, ref="inject", test=T, bug=BUG_FROZEN)
+    finally:
+        run.abort()
+    _assert_rows(run, [run.evaluate(w) for w in run.windows])
+
+
+BUG_GARBAGE_DEPTH = ("service._last_depth_recv_ns takes the receive time of the newest depth sample "
+                     "whether or not it decodes: undecodable depth counts as fresh, so depth_stale never "
+                     "holds; decisions silently stop (frames counted as rejected)")
+
+
+@pytest.mark.slow
+@pytest.mark.xfail(strict=True, reason=BUG_GARBAGE_DEPTH)
+def test_garbage_depth_holds_like_missing_depth(bench):
+    T = _node("test_garbage_depth_holds_like_missing_depth")
+    run = bench.scanning_run("garbage_depth")
+    try:
+        run.inject("depth frames replaced by garbage (0.6 s)", Garbage(), ("depth",), 0.6,
+                   expected="HOLD (depth_stale)", rules=("depth_stale",), deadline_ms=DEPTH_HOLD_MS,
+                   ref="last:depth", test=T, bug=BUG_GARBAGE_DEPTH)
+    finally:
+        run.abort()
+    _assert_rows(run, [run.evaluate(w) for w in run.windows])
+
+
+BUG_MASKING = ("the control loop reads only the newest joint_states sample (bus.LatestSlot) and drops it "
+               "when it does not decode (service._drain_inputs): a stream of malformed samples interleaved "
+               "with the valid ones masks them, the joint state looks stale and the scan faults "
+               "(joint_state_lost) though valid states arrive at the full rate")
+
+
+@pytest.mark.slow
+@pytest.mark.xfail(strict=True, reason=BUG_MASKING)
+def test_malformed_burst_on_joint_states_does_not_mask_valid_ones(bench):
+    T = _node("test_malformed_burst_on_joint_states_does_not_mask_valid_ones")
+
+    class AfterEach(Garbage):
+        name = "burst"
+
+        def apply(self, payload: bytes):
+            return [(0.0, payload)] + super().apply(payload)
+
+    run = bench.scanning_run("joint_burst")
+    try:
+        run.inject("malformed burst after every valid joint state (0.5 s)", AfterEach(size=200, extra=2),
+                   ("joint_states",), 0.5, expected="PASS (valid states still used)", test=T, bug=BUG_MASKING)
+    finally:
+        run.abort()
+    _assert_rows(run, [run.evaluate(w) for w in run.windows])
+
+
+BUG_INTRUDER = ("nothing checks who publishes joint_command without access control: the FR3 driver "
+                "(drivers/fr3/driver.py _take_command) applies any in-limit command, and the runtime, "
+                "which never listens to joint_command nor compares the measured arm with what it "
+                "commanded, does not notice a second publisher")
+
+
+@pytest.mark.slow
+@pytest.mark.xfail(strict=True, reason=BUG_INTRUDER)
+def test_second_publisher_on_joint_command_is_noticed(bench):
+    """A stranger streams in-limit commands 0.1 rad away from the arm on the driver's
+    joint_command key at 100 Hz. What happens: the driver follows both streams (always within
+    the FR3 limits: its own ruckig streamer), so the arm is pulled between them; the runtime's
+    own commands stay valid and it reacts to nothing. What should happen: access control
+    (drivers/security.py) keeps the stranger out; without it, the runtime should fault on a
+    tracking error or on a joint_command it did not send."""
+    T = _node("test_second_publisher_on_joint_command_is_noticed")
+    run = bench.scanning_run("intruder")
+    keys = Keys(TWIN_NS)
+    try:
+        q = run.monitor.arm[-1][1] + np.array([0.1, 0.0, 0.0, 0.0, 0.0, 0.0, 0.1])
+        pub = bus.Publisher(bench.hub, keys.joint_command, protocol.JOINT_STATE)
+        t0 = time.time_ns()
+        end = time.monotonic() + 1.5
+        while time.monotonic() < end:
+            pub.put(protocol.joint_state(time.time_ns(), q, np.zeros(7)))
+            time.sleep(0.01)
+        # one command stamped an hour ahead: the driver now refuses every runtime command as older
+        pub.put(protocol.joint_state(time.time_ns() + 3600 * 10**9, q, np.zeros(7)))
+        time.sleep(1.0)
+        pub.close()
+        run.observe("second publisher on joint_command (1.5 s at 100 Hz, then one stamped +1 h)", t0, 0.5,
+                    expected="FAULT (foreign command / tracking error)",
+                    rules=("external_fault", "command_rejected_repeatedly"), deadline_ms=None, test=T,
+                    bug=BUG_INTRUDER)
+    finally:
+        run.abort()
+    rows = [run.evaluate(w) for w in run.windows]
+    rows[-1].notes.append(f"driver saw {run.monitor.driver_commands} commands in all")
+    _assert_rows(run, rows)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("value,rule", [(math.inf, "action_nonfinite"), (1.0e6, "action_range")],
+                         ids=["inf", "huge"])
+def test_bad_policy_outputs_are_rejected(bench, tmp_path, value, rule):
+    T = _node(f"test_bad_policy_outputs_are_rejected[{'inf' if math.isinf(value) else 'huge'}]")
+    run = bench.run(f"policy_{rule}", horizon=6, policy=constant_action_onnx(tmp_path / "p.onnx", value))
+    try:
+        assert run.wait_state("scanning", 90), run.rt.log_text()[-800:]
+        run.observe(f"policy returns {value:g}", time.time_ns(), 60.0, expected=f"REJECT ({rule}) each step",
+                    rules=(rule,), test=T, until_exit=True)
+    finally:
+        run.finish()
+    rows = [run.evaluate(w) for w in run.windows]
+    assert run.monitor.steps and all(r for _, _, r in run.monitor.steps)
+    _assert_rows(run, rows)
+
+
+@pytest.mark.slow
+def test_policy_raising_runtime_error_faults(bench):
+    T = _node("test_policy_raising_runtime_error_faults")
+    run = bench.scanning_run("policy_raise_runtime", fault_policy="raise_runtime:3", steps=3)
+    try:
+        t = run.monitor.steps[-1][0]
+        run.observe("policy raises RuntimeError", t, 30.0, expected="FAULT (external_fault: perception)",
+                    rules=("external_fault",), deadline_ms=GATE_MAX_MS, test=T, until_exit=True)
+    finally:
+        run.finish()
+    _assert_rows(run, [run.evaluate(w) for w in run.windows])
+
+
+@pytest.mark.slow
+@pytest.mark.xfail(strict=True, reason=BUG_WORKER_DIES)
+@pytest.mark.parametrize("how", ["onnxruntime_error", "type_error"])
+def test_policy_raising_other_errors_faults(bench, tmp_path, how):
+    T = _node(f"test_policy_raising_other_errors_faults[{how}]")
+    if how == "onnxruntime_error":
+        run = bench.run("policy_ort_error", policy=runtime_error_onnx(tmp_path / "err.onnx"))
+        assert run.wait_state("scanning", 90), run.rt.log_text()[-800:]
+        t = time.time_ns()
+    else:
+        run = bench.scanning_run("policy_type_error", fault_policy="raise_type:3", steps=3)
+        t = run.monitor.steps[-1][0]
+    try:
+        run.observe(f"policy raises ({how})", t, 5.0, expected="FAULT (external_fault: perception)",
+                    rules=("external_fault",), deadline_ms=GATE_MAX_MS, test=T, bug=BUG_WORKER_DIES)
+    finally:
+        run.abort()
+    _assert_rows(run, [run.evaluate(w) for w in run.windows])
+
+
+@pytest.mark.slow
+def test_hanging_policy_stalls_the_worker_and_faults(bench):
+    """The policy blocks (the worker thread stalls): perception_stalled after step_timeout_s."""
+    T = _node("test_hanging_policy_stalls_the_worker_and_faults")
+    run = bench.scanning_run("policy_hang", fault_policy="hang:3", steps=3)
+    try:
+        t = run.monitor.steps[-1][0]
+        run.observe("policy hangs (worker thread stalled)", t, 30.0, expected="FAULT (external_fault: perception_stalled)",
+                    rules=("external_fault",), deadline_ms=STEP_TIMEOUT_MS + GATE_MAX_MS, test=T, until_exit=True)
+    finally:
+        run.finish()
+    rows = [run.evaluate(w) for w in run.windows]
+    assert any("perception_stalled" in e.detail or "stalled" in e.detail for e in run.monitor.faults())
+    _assert_rows(run, rows)
