@@ -2,7 +2,7 @@
 
 Usage::
 
-    .venv/bin/python benchmarks/bench_registration.py                 # cost per frame (1 jaw)
+    .venv/bin/python benchmarks/bench_registration.py                 # cost per frame + GIL probe
     .venv/bin/python benchmarks/bench_registration.py --table --jaws 10 --jobs 2 \\
         --out /tmp/reg_table                                          # the results table
 
@@ -15,7 +15,8 @@ best rigid fit of the reconstruction onto the true jaw surface (shape); trueness
 distance from the reconstruction's points to the true surface (raw / after the fit); the
 integration-pose surface
 error (RMS displacement of the field of view at 11.5 mm, median over frames). Cost: wall time of
-each ``PoseCorrector.correct`` call (median, p95; budget 50 ms per frame).
+each ``PoseCorrector.correct`` call (median, p95; budget 50 ms per frame), and how late 1 ms
+timer sleeps on the main thread wake while a worker thread registers (the control loop's view).
 """
 
 from __future__ import annotations
@@ -24,12 +25,14 @@ import argparse
 import json
 import multiprocessing as mp
 import sys
+import threading
+import time
 from pathlib import Path
 
 import numpy as np
 
 from oralscan.policy_models.baselines import DenseSweepPolicy
-from oralscan.runtime.registration import PoseCorrector, RegistrationConfig
+from oralscan.runtime.registration import PoseCorrector, RegistrationConfig, depth_points
 from oralscan.runtime.session import SessionConfig
 from oralscan.sim_twin.coverage import CoverageConfig
 from oralscan.sim_twin.jaws import HELD_OUT_SEEDS, generate_jaw
@@ -143,6 +146,49 @@ def cost(rows: list[dict]) -> str:
             f"(budget {BUDGET_S * 1e3:.0f} ms per perception step)")
 
 
+def gil_probe(seed: int, seconds: float = 3.0) -> str:
+    """Control-loop view of the cost: 1 ms sleeps on the main thread (the event loop's timer
+    ticks) while a worker thread runs ``correct()`` back to back on frames of a dense sweep,
+    against the same sleeps with an idle worker. open3d calls that hold the GIL would show up
+    as late wake-ups of the whole call's length."""
+    ro = _rollout(seed)
+    policy = DenseSweepPolicy(ro.jaw, ro.T_world_jaw, ro.cfg.workspace, ro.kinematics)
+    errors = ERRORS["all of the above"]
+    ep = ro.run_perturbed(policy, errors, PoseCorrector(RegistrationConfig(enabled=True)), seed=0)
+    model = np.array(ep.result.reconstruction)
+    frames = [(depth_points(ro.scanner.render(T), ro.scanner.K), Tk) for T, Tk in
+              zip(ep.log.T_true[-40:], ep.log.T_kin[-40:])]
+    corrector = PoseCorrector(RegistrationConfig(enabled=True))
+    stop = threading.Event()
+
+    def work() -> None:
+        while not stop.is_set():
+            for pts, Tk in frames:
+                corrector.reset()
+                corrector.correct(pts, Tk, model)
+
+    def late(duration: float) -> np.ndarray:
+        out = []
+        t = time.perf_counter()
+        end = t + duration
+        while t < end:
+            time.sleep(0.001)
+            now = time.perf_counter()
+            out.append(now - t - 0.001)
+            t = now
+        return np.asarray(out)
+
+    idle = late(seconds)
+    worker = threading.Thread(target=work)
+    worker.start()
+    busy = late(seconds)
+    stop.set()
+    worker.join()
+    return "\n".join(f"1 ms sleep lateness, {name}: median {np.median(x) * 1e3:.2f} ms, p99 "
+                     f"{np.percentile(x, 99) * 1e3:.2f} ms, max {x.max() * 1e3:.2f} ms"
+                     for name, x in (("idle worker", idle), ("worker running correct()", busy)))
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--table", action="store_true", help="run every error condition (default: cost only)")
@@ -164,6 +210,8 @@ def main(argv: list[str] | None = None) -> int:
     else:
         rows = [run_condition(t) for t in tasks]
     print(cost(rows))
+    if not a.table:
+        print(gil_probe(seeds[0]))
     if a.table:
         md = table(rows)
         print(md)

@@ -1,16 +1,22 @@
 """Execute a calibration plan through the runtime's safe motion path and record the views.
 
 The motion path is the runtime's own, piece for piece (:mod:`oralscan.runtime.service`): every
-100 Hz tick the newest measured joint state → a Cartesian TCP setpoint moved toward the current
-waypoint at no more than ``speed_fraction`` × the supervisor's TCP speed caps → one DLS IK step from the measured
-state (:meth:`Kinematics.ik_step`, the runtime's damping and step bound) → the ruckig follower
+100 Hz tick a Cartesian TCP setpoint moved toward the current waypoint at no more than
+``speed_fraction`` × the supervisor's TCP speed caps → one DLS IK step
+(:meth:`Kinematics.ik_step`, the runtime's damping and step bound) → the ruckig follower
 (:class:`~oralscan.runtime.trajectory.TrajectoryGenerator`) → the safety supervisor
-(:meth:`Supervisor.on_tick`: FR3 limits, TCP caps, staleness, liveliness, contact, e-stop) →
-``joint_command``. The supervisor's scan state machine frames the run: APPROACH (a joint-space
-move to the plan's approach pose above the first view; its joint setpoint also advances no
-faster than the TCP caps allow), SCANNING while the views are visited (so every proposal is also
-held to the workspace box and the depth stream must stay fresh), then RETRACT (straight up) and
-IDLE.
+(:meth:`Supervisor.on_tick` with the newest measured joint state: FR3 limits, TCP caps,
+staleness, liveliness, contact, e-stop) → ``joint_command``. The supervisor's scan state machine
+frames the run: APPROACH (a joint-space move to the plan's approach pose above the first view;
+its joint setpoint also advances no faster than the TCP caps allow), SCANNING while the views
+are visited (so every proposal is also held to the workspace box and the depth stream must stay
+fresh), then RETRACT (straight up) and IDLE.
+
+One difference from the runtime's scan loop: the IK step starts from the *commanded* joints (the
+follower's last setpoint), not the measured ones, so the commanded TCP path is the Cartesian line
+itself however far the arm lags behind (the realtime twin on a loaded machine lags by tens of
+ms, and stepping from the lagging state let the TCP stray out of the workspace box). Arrival
+and stillness are judged on the measured joints.
 
 At each view the sequencer waits until the waypoint is reached (the runtime's reach tolerances),
 the follower is at rest and the measured joint speed has stayed below ``settle_speed`` for
@@ -68,6 +74,10 @@ class CollectConfig:
                                   doc="the TCP setpoint moves at this fraction of the supervisor's "
                                       "TCP speed caps (the followed motion overshoots the setpoint's "
                                       "speed a little; the runtime's scan uses 0.9)")
+    leash_ticks: float = param(5.0, lo=1.0, hi=100.0,
+                               doc="the setpoint waits while the commanded TCP trails it by more "
+                                   "than this many ticks of setpoint motion (after a HOLD, the "
+                                   "commanded path rejoins the line instead of cutting across)")
 
 
 class CollectError(RuntimeError):
@@ -157,6 +167,7 @@ class CollectSequencer:
         self._q_sp: np.ndarray | None = None
         self._still_since: int | None = None
         self._window: tuple[int, int] | None = None     # (start_ns, depth_count at start)
+        self._last_hold: SafetyEvent | None = None
 
     # -- state ---------------------------------------------------------------------------
     @property
@@ -187,33 +198,47 @@ class CollectSequencer:
             self._progress("fault", reason)
 
     # -- motion --------------------------------------------------------------------------
-    def _cart_setpoint(self, q: np.ndarray, T_goal: np.ndarray) -> np.ndarray:
-        """The runtime's Cartesian setpoint step toward ``T_goal`` (base), capped speeds × dt."""
+    def _cart_setpoint(self, q_cmd: np.ndarray, T_goal: np.ndarray) -> np.ndarray:
+        """The runtime's Cartesian setpoint step toward ``T_goal`` (base), capped speeds × dt.
+
+        Leashed: while the commanded TCP (FK of ``q_cmd``) is more than ``leash_ticks`` steps from
+        the setpoint (a HOLD stopped the follower, or IK lags), the setpoint waits, so the commanded
+        path never cuts across to a setpoint far ahead on the line.
+        """
+        T_cmd = self.kin.fk(q_cmd, "tcp")
         if self._T_sp is None:
-            self._T_sp = self.kin.fk(q, "tcp")
-        tcp = self.rt.safety.tcp
+            self._T_sp = T_cmd
+        tcp, f = self.rt.safety.tcp, self.cfg.speed_fraction * self.dt
+        step, rstep = f * tcp.speed_max, f * tcp.angular_speed_max
+        leash = self.cfg.leash_ticks
+        if (float(np.linalg.norm(T_cmd[:3, 3] - self._T_sp[:3, 3])) > leash * step
+                or float(np.linalg.norm(so3_log(T_cmd[:3, :3].T @ self._T_sp[:3, :3]))) > leash * rstep):
+            return self._T_sp
         dp = T_goal[:3, 3] - self._T_sp[:3, 3]
         n = float(np.linalg.norm(dp))
-        step = self.cfg.speed_fraction * tcp.speed_max * self.dt
         T = self._T_sp.copy()
         T[:3, 3] += dp if n <= step else dp * (step / n)
         w = so3_log(self._T_sp[:3, :3].T @ T_goal[:3, :3])
         th = float(np.linalg.norm(w))
-        rstep = self.cfg.speed_fraction * tcp.angular_speed_max * self.dt
         T[:3, :3] = self._T_sp[:3, :3] @ so3_exp(w if th <= rstep else w * (rstep / th))
         self._T_sp = T
         return T
 
-    def _joint_setpoint(self, q: np.ndarray, q_goal: np.ndarray) -> np.ndarray:
+    def _joint_setpoint(self, q_cmd: np.ndarray, q_goal: np.ndarray) -> np.ndarray:
         """A joint setpoint moved toward ``q_goal`` so that the TCP moves no faster than
-        ``speed_fraction`` × the caps (first order: |J_v Δq|, |J_ω Δq| per tick)."""
+        ``speed_fraction`` × the caps (first order: |J_v Δq|, |J_ω Δq| per tick); leashed to the
+        commanded joints ``q_cmd`` like the Cartesian setpoint."""
         if self._q_sp is None:
-            self._q_sp = q.copy()
-        delta = q_goal - self._q_sp
+            self._q_sp = q_cmd.copy()
         J = self.kin.jacobian(self._q_sp, "tcp")
-        tcp = self.rt.safety.tcp
+        tcp, f = self.rt.safety.tcp, self.cfg.speed_fraction * self.dt
+        lag = J @ (self._q_sp - q_cmd)
+        leash = self.cfg.leash_ticks * f
+        if (float(np.linalg.norm(lag[:3])) > leash * tcp.speed_max
+                or float(np.linalg.norm(lag[3:])) > leash * tcp.angular_speed_max):
+            return self._q_sp
+        delta = q_goal - self._q_sp
         v, w = float(np.linalg.norm(J[:3] @ delta)), float(np.linalg.norm(J[3:] @ delta))
-        f = self.cfg.speed_fraction * self.dt
         s = min(1.0, f * tcp.speed_max / max(v, 1e-12), f * tcp.angular_speed_max / max(w, 1e-12))
         self._q_sp = self._q_sp + s * delta
         return self._q_sp
@@ -242,9 +267,10 @@ class CollectSequencer:
                 self.stop(f"{self.phase} waypoint not reached in {self.cfg.move_timeout_s} s", now)
                 return None
             g = self._goals[0]
+            q_cmd = self.trajectory.follower.state.q
             if g.kind == "joint":
-                return self._joint_setpoint(m.q, g.q)
-            return self.kin.ik_step(m.q, self._cart_setpoint(m.q, g.T),
+                return self._joint_setpoint(q_cmd, g.q)
+            return self.kin.ik_step(q_cmd, self._cart_setpoint(q_cmd, g.T),
                                     damping=self.rt.control.ik_damping,
                                     max_step=self.rt.control.ik_max_step)
         if self.phase == "settle":
@@ -319,9 +345,14 @@ class CollectSequencer:
             c = decision.command
             follower.reset(c.q, c.dq, c.ddq)
             self._seeded = True
+        held = [e for e in decision.events if e.active and e.reaction is Reaction.HOLD]
+        if held:
+            self._last_hold = held[-1]
         if sv.scan.state is ScanState.FAULT and self.phase != "fault":
             latched = sv.status().latched
             self.error = f"{latched.rule.value}: {latched.detail}" if latched else "supervisor fault"
+            if self._last_hold is not None:
+                self.error += f" (last hold: {self._last_hold.rule.value}: {self._last_hold.detail})"
             self._window = None
             self._progress("fault", self.error)
         return TickResult(decision, self._window is not None, closed)

@@ -14,7 +14,9 @@ Pipeline (:func:`train`):
    critic (separate parameters) and the paper's hyperparameters (:class:`PPOConfig`);
 3. optional behaviour-cloning warm start (:func:`behaviour_cloning`): the dense-sweep planner
    drives ``bc.episodes`` training episodes, the actor's mean regresses its raw actions (MSE),
-   then the action std is set to ``bc.std_after`` (``OUT/checkpoints/policy_bc.pt``);
+   optionally ``bc.dagger_rounds`` DAgger rounds follow (the clone drives, the planner labels the
+   states it visits, the actor refits on all data so far); then the action std is set to
+   ``bc.std_after`` (``OUT/checkpoints/policy_bc.pt``);
 4. PPO iterations (rollout of ``num_steps_per_env`` steps per env, GAE, ``update``) until
    ``max_iterations`` or the wall-clock budget; each iteration goes to TensorBoard (rsl-rl's
    logger, under ``OUT/tb``), to ``OUT/curves.csv`` and to a progress line;
@@ -86,6 +88,9 @@ class BCConfig:
     batch_size: int = param(32, lo=1, hi=4096, doc="minibatch size")
     learning_rate: float = param(1e-3, lo=1e-6, hi=1.0, doc="Adam learning rate")
     std_after: float = param(0.3, lo=1e-3, hi=10.0, doc="action std set after cloning (exploration around the clone)")
+    dagger_rounds: int = param(0, lo=0, hi=100, doc="DAgger rounds after cloning: the clone drives, the planner labels")
+    dagger_episodes: int = param(12, lo=1, hi=10_000, doc="episodes per DAgger round")
+    dagger_epochs: int = param(3, lo=1, hi=1000, doc="passes over all data gathered so far after each round")
 
 
 @dataclass(frozen=True)
@@ -154,18 +159,26 @@ def make_runner(env: VecScanEnv, cfg: TrainConfig, log_dir: Path | None):
 
 
 # ------------------------------------------------------------------------------------ BC
-def collect_demonstrations(env: ScanEnv, episodes: int) -> dict[str, np.ndarray]:
-    """Run the dense-sweep planner for ``episodes`` episodes of ``env``.
+def collect_demonstrations(env: ScanEnv, episodes: int, learner=None) -> dict[str, np.ndarray]:
+    """Episodes of ``env`` labelled by the dense-sweep planner.
+
+    Args:
+        env: a training environment.
+        episodes: how many.
+        learner: None = the planner drives (behaviour cloning); an actor model = its mean drives
+            and the planner, run alongside on the same observations, only labels (DAgger).
 
     Returns:
         {"states": (N, 51, 55, 30) uint8 memory states seen, "proprio": (N, 21) float32,
-        "actions": (N, 6) float32 the planner's raw actions, "c_bar": (episodes,) final c̄}.
+        "actions": (N, 6) float32 the planner's raw actions, "c_bar": (episodes,) final gated c̄
+        of the driving policy}.
     """
     from oralscan.policy_models.baselines import DenseSweepPolicy
+    from tensordict import TensorDict
     states, props, acts, finals = [], [], [], []
     ws = env.cfg.rollout.workspace
     for _ in range(episodes):
-        _, proprio = env.reset()
+        memory, proprio = env.reset()
         teacher = DenseSweepPolicy(env.ro.jaw, env.ro.T_world_jaw, ws, env.ro.kinematics)
         done = False
         while not done:
@@ -173,11 +186,20 @@ def collect_demonstrations(env: ScanEnv, episodes: int) -> dict[str, np.ndarray]
             states.append(np.array(env.session.memory.states(), dtype=np.uint8))
             props.append(proprio)
             acts.append(a.astype(np.float32))
+            if learner is not None:
+                obs = TensorDict({"memory": torch.from_numpy(memory)[None], "proprio": torch.from_numpy(proprio)[None]},
+                                 batch_size=[1])
+                with torch.inference_mode():
+                    a = learner(obs)[0].numpy().astype(np.float64)
             res = env.step(a)
-            proprio, done = res.proprio, res.done
+            memory, proprio, done = res.memory, res.proprio, res.done
         finals.append(res.info["episode"]["c_bar"])
     return {"states": np.stack(states), "proprio": np.stack(props), "actions": np.stack(acts),
             "c_bar": np.asarray(finals)}
+
+
+def _concat(a: dict[str, np.ndarray], b: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    return {k: np.concatenate([a[k], b[k]]) for k in a}
 
 
 def _memory_input(states: torch.Tensor, channels: int) -> torch.Tensor:
@@ -189,8 +211,9 @@ def _memory_input(states: torch.Tensor, channels: int) -> torch.Tensor:
 
 
 def behaviour_cloning(actor_model, demos: dict[str, np.ndarray], cfg: BCConfig, channels: int,
-                      seed: int = 0) -> list[float]:
-    """Fit the actor's mean to the demonstrations (MSE); returns the mean loss per epoch.
+                      seed: int = 0, epochs: int | None = None) -> list[float]:
+    """Fit the actor's mean to the demonstrations (MSE) for ``epochs`` (default ``cfg.epochs``)
+    passes; returns the mean loss per epoch.
 
     The actor trains in train mode (BatchNorm statistics follow the demonstrations) and is left
     in eval mode with its std set to ``cfg.std_after``.
@@ -203,7 +226,7 @@ def behaviour_cloning(actor_model, demos: dict[str, np.ndarray], cfg: BCConfig, 
     opt = torch.optim.Adam(net.parameters(), lr=cfg.learning_rate)
     losses = []
     net.train()
-    for _ in range(cfg.epochs):
+    for _ in range(cfg.epochs if epochs is None else epochs):
         order = torch.randperm(len(act), generator=gen)
         total = 0.0
         for i in range(0, len(order), cfg.batch_size):
@@ -278,9 +301,48 @@ def _mean(rows: list[dict], key: str) -> float:
     return float(np.mean([r[key] for r in rows])) if rows else float("nan")
 
 
+def _load_actor(actor_model, path: Path) -> None:
+    """Copy an export-format checkpoint's actor (weights, BatchNorm statistics, std) into the rsl-rl actor."""
+    from oralscan.policy_models.export import load_checkpoint
+    actor, _ = load_checkpoint(path)
+    actor_model.net.load_state_dict(actor.net.state_dict())
+    actor_model.eval()
+    with torch.no_grad():
+        actor_model.distribution.log_std.copy_(actor.log_std.detach())
+
+
+def _warm_start(actor_model, env: ScanEnv, cfg: TrainConfig, clone: bool, progress: bool) -> dict[str, Any]:
+    """Behaviour cloning (when ``clone``) then ``dagger_rounds`` DAgger rounds; returns a summary."""
+    bc, tb = cfg.bc, time.perf_counter()
+    summary: dict[str, Any] = {"demo_steps": 0, "rounds": []}
+    data = None
+    if clone:
+        data = collect_demonstrations(env, bc.episodes)
+        losses = behaviour_cloning(actor_model, data, bc, cfg.env.channels, cfg.seed)
+        summary["rounds"].append({"kind": "bc", "steps": int(len(data["actions"])),
+                                  "driver_c_bar": float(data["c_bar"].mean()), "losses": losses})
+    for r in range(bc.dagger_rounds):
+        new = collect_demonstrations(env, bc.dagger_episodes, learner=actor_model)
+        data = new if data is None else _concat(data, new)
+        losses = behaviour_cloning(actor_model, data, bc, cfg.env.channels, cfg.seed + r + 1, epochs=bc.dagger_epochs)
+        summary["rounds"].append({"kind": f"dagger{r + 1}", "steps": int(len(new["actions"])),
+                                  "driver_c_bar": float(new["c_bar"].mean()), "losses": losses})
+    summary["demo_steps"] = 0 if data is None else int(len(data["actions"]))
+    summary["wall_s"] = time.perf_counter() - tb
+    if progress:
+        for rd in summary["rounds"]:
+            print(f"[bc] {rd['kind']}: {rd['steps']} steps, driver c̄ {rd['driver_c_bar']:.3f}, "
+                  f"MSE per epoch {[round(v, 4) for v in rd['losses']]}", flush=True)
+    return summary
+
+
 def train(cfg: TrainConfig, out: Path, resume: Path | None = None, export: bool = True,
-          tensorboard: bool = True, progress: bool = True) -> TrainResult:
-    """Run the pipeline of the module docstring; writes everything under ``out``."""
+          tensorboard: bool = True, progress: bool = True, init: Path | None = None) -> TrainResult:
+    """Run the pipeline of the module docstring; writes everything under ``out``.
+
+    ``init``: start the actor from an export-format checkpoint (e.g. an earlier run's
+    ``policy_bc.pt``); with BC enabled, cloning is then skipped and only the DAgger rounds run.
+    """
     t0 = time.perf_counter()
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -300,18 +362,12 @@ def train(cfg: TrainConfig, out: Path, resume: Path | None = None, export: bool 
     else:
         if curves.exists():
             curves.unlink()
+        if init is not None:
+            _load_actor(alg.actor, init)
         if cfg.bc.enabled:
-            tb = time.perf_counter()
-            demos = collect_demonstrations(env.envs[0], cfg.bc.episodes)
-            losses = behaviour_cloning(alg.actor, demos, cfg.bc, cfg.env.channels, cfg.seed)
-            (out / "checkpoints").mkdir(parents=True, exist_ok=True)
-            counters["bc"] = {"demo_steps": int(len(demos["actions"])), "teacher_c_bar": float(demos["c_bar"].mean()),
-                              "losses": losses, "wall_s": time.perf_counter() - tb}
-            if progress:
-                print(f"[bc] {len(demos['actions'])} dense-sweep steps (teacher c̄ {demos['c_bar'].mean():.3f}), "
-                      f"MSE per epoch {[round(v, 4) for v in losses]}, {time.perf_counter() - tb:.0f} s", flush=True)
+            counters["bc"] = _warm_start(alg.actor, env.envs[0], cfg, init is None, progress)
             save_checkpoint(out / "checkpoints" / "policy_bc.pt", to_actor_critic(alg.actor, alg.critic), to_dict(cfg),
-                            f"bc-dense-sweep-{len(demos['actions'])}steps")
+                            f"bc-dense-sweep-{counters['bc']['demo_steps']}steps")
             env.envs[0].reset()
     alg.eval_mode()
     runner.logger.init_logging_writer()
@@ -396,6 +452,8 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--config", type=Path, help="TOML training config (default: built-in defaults = the paper's)")
     p.add_argument("--out", type=Path, required=True, help="run folder")
     p.add_argument("--resume", type=Path, help="resume from an rsl_latest.pt checkpoint")
+    p.add_argument("--init", type=Path, help="start the actor from an export-format checkpoint (skips cloning)")
+    p.add_argument("--dagger", type=int, help="DAgger rounds after cloning (overrides the config)")
     p.add_argument("--time-budget", type=float, help="wall-clock budget in s (overrides the config)")
     p.add_argument("--iterations", type=int, help="PPO updates at most (overrides the config)")
     p.add_argument("--envs", type=int, help="parallel environments (overrides the config)")
@@ -423,6 +481,8 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
         changes["curriculum"] = replace(cfg.curriculum, enabled=False)
     if args.no_bc:
         changes["bc"] = replace(cfg.bc, enabled=False)
+    elif args.dagger is not None:
+        changes["bc"] = replace(cfg.bc, dagger_rounds=args.dagger)
     if args.time_budget is not None:
         changes["time_budget_s"] = args.time_budget
     if args.iterations is not None:
@@ -441,7 +501,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"oralscan-train: {exc}", file=sys.stderr)
         return 2
     res = train(cfg, args.out, resume=args.resume, export=not args.no_export, tensorboard=not args.no_tensorboard,
-                progress=not args.quiet)
+                progress=not args.quiet, init=args.init)
     print(f"oralscan-train: {res.iterations} updates, {res.env_steps} env steps, {res.episodes} episodes, "
           f"curriculum stage {res.stage}, {res.wall_s:.0f} s wall, env {res.env_steps_per_s:.1f} steps/s; "
           f"checkpoint {res.checkpoint}" + (f", policy {res.onnx}" if res.onnx else ""))

@@ -14,8 +14,8 @@ the kinematic pose:
    holds ``min_model_points`` points inside the predicted frame's box;
 3. **ICP**: the frame's points (scanner frame, voxel-downsampled to ``source_voxel``) are
    registered to the model crop around them (the model points inside the frame points' box in
-   the predicted scanner frame, grown by ``crop_margin``; downsampled to ``target_voxel``, normals from ``normal_knn`` neighbours
-   within ``normal_radius``) by open3d point-to-plane ICP seeded with ``T_pred``, coarse to fine
+   the predicted scanner frame, grown by ``crop_margin``; downsampled to ``target_voxel``; normals
+   by PCA over the 3 × 3 × 3 cells of ``normal_cell`` around each point) by open3d point-to-plane ICP seeded with ``T_pred``, coarse to fine
    over ``max_correspondence`` distances;
 4. **acceptance**: fitness (fraction of frame points with a model point within the final
    correspondence distance) ≥ ``min_fitness``, inlier RMSE ≤ ``max_inlier_rmse``, the geometry
@@ -85,8 +85,8 @@ class RegistrationConfig:
     target_voxel: float = param(0.0005, lo=1e-5, hi=0.005, unit="m", doc="model-crop downsampling voxel")
     crop_margin: float = param(0.0015, lo=0.0, hi=0.05, unit="m",
                                doc="model crop = predicted frame bounding box grown by this")
-    normal_radius: float = param(0.0012, lo=1e-4, hi=0.01, unit="m", doc="model normal estimation radius")
-    normal_knn: int = param(10, lo=3, hi=100, doc="model normal estimation: at most this many neighbours")
+    normal_cell: float = param(0.0006, lo=1e-4, hi=0.005, unit="m",
+                               doc="model normals: PCA over the 3 × 3 × 3 cells of this size around a point")
     max_correspondence: tuple[float, ...] = param(
         (0.0015, 0.0005), lo=1e-5, hi=0.02, unit="m",
         doc="ICP correspondence distance per stage, coarse to fine (the last one scores fitness)")
@@ -198,6 +198,47 @@ def _orthonormal(T: np.ndarray) -> np.ndarray:
     return out
 
 
+def _first_per_cell(points: np.ndarray, cell: float) -> np.ndarray:
+    """Indices of the first point of ``points`` (n, 3) m in each occupied cube of ``cell`` m
+    (voxel downsampling that keeps measured points, like the memory's cloud)."""
+    c = np.floor((points - points.min(axis=0)) / cell).astype(np.int64)
+    key = (c[:, 0] << 42) | (c[:, 1] << 21) | c[:, 2]
+    return np.sort(np.unique(key, return_index=True)[1])
+
+
+def _grid_normals(points: np.ndarray, cell: float) -> np.ndarray:
+    """(n, 3) unit normals of ``points`` (n, 3) m: the least-variance direction of the points in
+    the 3 × 3 × 3 cells of ``cell`` m around each point's cell (per-cell moment sums, the 27
+    neighbours found by binary search in the sorted cell keys; one eigendecomposition per cell).
+
+    Pure numpy on purpose: open3d's normal estimation and voxel downsampling hold the GIL for
+    their whole run, which would stall the control loop while the perception worker registers.
+    """
+    x = points - points.min(axis=0)
+    c = np.floor(x / cell).astype(np.int64) + 1              # >= 1: neighbours stay >= 0
+    key = (c[:, 0] << 42) | (c[:, 1] << 21) | c[:, 2]
+    cells, inv = np.unique(key, return_inverse=True)
+    cols = [np.ones(len(x))] + [x[:, i] for i in range(3)] + [x[:, i] * x[:, j] for i in range(3) for j in range(i, 3)]
+    own = np.stack([np.bincount(inv, weights=w, minlength=len(cells)) for w in cols])
+    total = np.zeros_like(own)
+    for dx in (-1, 0, 1):
+        for dy in (-1, 0, 1):
+            for dz in (-1, 0, 1):
+                nkey = cells + ((dx << 42) + (dy << 21) + dz)
+                k = np.minimum(np.searchsorted(cells, nkey), len(cells) - 1)
+                hit = cells[k] == nkey
+                total[:, hit] += own[:, k[hit]]
+    n = total[0]
+    mean = total[1:4] / n
+    cov = np.empty((len(cells), 3, 3))
+    k = 4
+    for i in range(3):
+        for j in range(i, 3):
+            cov[:, i, j] = cov[:, j, i] = total[k] / n - mean[i] * mean[j]
+            k += 1
+    return np.linalg.eigh(cov)[1][:, :, 0][inv]
+
+
 def _cloud(points: np.ndarray) -> o3d.geometry.PointCloud:
     return o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.array(points, dtype=np.float64)))
 
@@ -217,7 +258,6 @@ class PoseCorrector:
         self._estimation = o3d.pipelines.registration.TransformationEstimationPointToPlane()
         self._criteria = o3d.pipelines.registration.ICPConvergenceCriteria(
             relative_fitness=1e-6, relative_rmse=1e-6, max_iteration=cfg.max_iterations)
-        self._search = o3d.geometry.KDTreeSearchParamHybrid(radius=cfg.normal_radius, max_nn=cfg.normal_knn)
         self.rejected: Counter[str] = Counter()
         """Rejected frames by reason (:data:`REJECT_REASONS`)."""
         self.reset()
@@ -295,16 +335,17 @@ class PoseCorrector:
         c = self.cfg
         if len(model) < c.min_model_points:
             return self._reject("no_model", T_pred, t0)
-        source = _cloud(src).voxel_down_sample(c.source_voxel)
+        source = _cloud(src[_first_per_cell(src, c.source_voxel)])
         n_src = len(source.points)
         if n_src < c.min_source_points:
             return self._reject("few_points", T_pred, t0, n_source=n_src)
         crop = self._crop(model, src, T_pred)
         if len(crop) < c.min_model_points:
             return self._reject("no_overlap", T_pred, t0, n_source=n_src, n_target=len(crop))
-        target = _cloud(crop).voxel_down_sample(c.target_voxel)
-        target.estimate_normals(self._search)
-        n_tgt = len(target.points)
+        crop = crop[_first_per_cell(crop, c.target_voxel)]
+        target = _cloud(crop)
+        target.normals = o3d.utility.Vector3dVector(_grid_normals(crop, c.normal_cell))
+        n_tgt = len(crop)
         reg = o3d.pipelines.registration
         T = T_pred
         result = None

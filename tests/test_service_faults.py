@@ -9,7 +9,7 @@ FR3 limits, and that the MCAP's ``safety_event`` topic names the rule (the file 
 is being written: its chunks are flushed every 0.5 s).
 
 The policy is in-process: it stands still (zero action) so that a scan stays put, and returns NaN
-when told to. Staleness thresholds are relaxed (joint state hold 0.1 s / fault 0.4 s) because
+when told to. Staleness thresholds are relaxed (joint state hold 0.2 s / fault 0.5 s) because
 this shared 2-core host pauses the twin's joint states for up to ~130 ms under load; the rules
 themselves are unit-tested at the shipped 30 / 100 ms in ``test_safety.py``.
 """
@@ -73,8 +73,16 @@ class Rig:
         d["bus"]["listen"] = [bus.endpoint(self.port)]
         d["session"]["horizon"] = 100_000
         d["session"]["far_patience"] = 10_000
-        d["safety"]["staleness"].update(joint_state_hold_s=0.1, joint_state_fault_s=0.4)
+        d["safety"]["staleness"].update(joint_state_hold_s=0.2, joint_state_fault_s=0.5)
+        d["control"]["waypoint_timeout_s"] = 60.0
         self.cfg: RuntimeConfig = from_dict(RuntimeConfig, d)
+        self.thread: threading.Thread | None = None
+        self._subs: list = []
+        self.session = self.client = self.twin = None
+
+    def start(self) -> None:
+        """Start the twin, open both sessions, start the service; :meth:`close` undoes any part."""
+        tmp = self.tmp
         self.twin = subprocess.Popen(
             [sys.executable, "-m", "oralscan.sim_twin.node", "--connect", bus.endpoint(self.port),
              "--no-noise", "--realtime-priority", str(self.cfg.control.realtime_priority)],
@@ -86,13 +94,13 @@ class Rig:
         self.service = RuntimeService(self.cfg, self.session, self.policy, Kinematics(), self.run_dir,
                                       policy_path=default_policy_path())
         self.commands: list[tuple[int, np.ndarray, np.ndarray]] = []
-        self.events: list[tuple[int, str, int, str]] = []   # (recv ns, rule, reaction, detail)
+        self.events: list[tuple[int, str, int, str]] = []   # (stamp ns, rule, reaction, detail)
         self._lock = threading.Lock()
-        self._subs = [bus.subscribe(self.client, KEYS.joint_command, protocol.JOINT_STATE, self._on_command),
+        self._subs += [bus.subscribe(self.client, KEYS.joint_command, protocol.JOINT_STATE, self._on_command),
                       bus.subscribe(self.client, KEYS.safety_event, protocol.SAFETY_EVENT, self._on_event)]
         self.estop_pub = bus.Publisher(self.client, KEYS.estop, protocol.ESTOP)
         self.contact_pub = bus.Publisher(self.client, KEYS.contact, protocol.CONTACT_EVENT)
-        watcher = bus.LivelinessWatcher(self.client, KEYS)
+        watcher = bus.LivelinessWatcher(self.session, KEYS)  # the runtime's session sees the twin
         try:
             for node in ("fr3_driver", "scanner_driver"):
                 assert watcher.wait(node, True, timeout_s=120.0), f"twin's {node} did not come up"
@@ -110,23 +118,24 @@ class Rig:
     def _on_event(self, r: bus.Received) -> None:
         m = r.decode()
         with self._lock:
-            self.events.append((r.recv_ns, m.rule_name, int(m.reaction), m.detail))
+            self.events.append((protocol.stamp_ns(m), m.rule_name, int(m.reaction), m.detail))
 
     def close(self) -> None:
-        self.service.request_stop()
-        self.thread.join(timeout=20.0)
+        if self.thread is not None:
+            self.service.request_stop()
+            self.thread.join(timeout=20.0)
         for s in self._subs:
             s.undeclare()
-        self.estop_pub.close()
-        self.contact_pub.close()
-        self.twin.send_signal(signal.SIGTERM)
-        try:
-            self.twin.wait(timeout=15.0)
-        except subprocess.TimeoutExpired:
-            self.twin.kill()
-            self.twin.wait()
-        self.client.close()
-        self.session.close()
+        if self.twin is not None:
+            self.twin.send_signal(signal.SIGTERM)
+            try:
+                self.twin.wait(timeout=15.0)
+            except subprocess.TimeoutExpired:
+                self.twin.kill()
+                self.twin.wait()
+        for z in (self.client, self.session):
+            if z is not None:
+                z.close()
 
     # -- control surface, through the real queries --------------------------------------------
     def query(self, key: str, data: str = "") -> dict:
@@ -140,7 +149,8 @@ class Rig:
         return self.query(KEYS.status_query)
 
     def inject(self, what: str) -> str:
-        reply = bus.request(self.client, inject_key("oralscan"), protocol.STRING,
+        # the twin only connects to the runtime's session (peers do not route for each other)
+        reply = bus.request(self.session, inject_key("oralscan"), protocol.STRING,
                             protocol.make(protocol.STRING, data=what), timeout_s=10.0)
         return reply[0].data
 
@@ -178,7 +188,8 @@ class Rig:
             return
         self.to_idle()
         self.query(KEYS.scan_start, "{}")
-        wait_for(lambda: self.status()["state"] == "scanning", 60.0, "scanning")
+        wait_for(lambda: self.status()["state"] == "scanning", 60.0,
+                 lambda: f"scanning (status {self.status()}, events {self.events[-5:]})")
         wait_for(lambda: self.service.session.steps >= 3, 20.0, "first decisions")
 
     def estop(self, engaged: bool) -> None:
@@ -220,19 +231,21 @@ class Rig:
         assert not problems, problems[:10]
 
 
-def wait_for(pred, timeout_s: float, what: str) -> None:
+def wait_for(pred, timeout_s: float, what) -> None:
+    """Poll ``pred`` until true; ``what`` (text, or a callable giving it) explains a timeout."""
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
         if pred():
             return
         time.sleep(0.05)
-    raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")
+    raise AssertionError(f"timed out after {timeout_s} s waiting for {what() if callable(what) else what}")
 
 
 @pytest.fixture(scope="module")
 def rig(tmp_path_factory):
     r = Rig(tmp_path_factory.mktemp("faults"))
     try:
+        r.start()
         yield r
     finally:
         r.close()
@@ -338,7 +351,7 @@ def test_estop_brakes_at_once_while_moving(rig):
     mark = rig.mark()
     rig.estop(True)
     wait_for(lambda: "estop" in _rules(rig.events_since(mark), reaction=2), 5.0, "estop brake")
-    onset = next(e[0] for e in rig.events_since(mark) if e[1] == "estop")
+    onset = next(e[0] for e in rig.events_since(mark) if e[1] == "estop")  # the tick that braked
     wait_for(lambda: rig.commands and not np.any(rig.commands[-1][2]), 5.0, "standstill")
     cmds = [c for c in rig.commands_since(mark) if c[0] >= onset]
     speeds = np.array([float(np.max(np.abs(c[2]))) for c in cmds])

@@ -93,6 +93,10 @@ def test_behaviour_cloning_fits_the_dense_sweep():
     losses = behaviour_cloning(runner.alg.actor, demos, cfg.bc, channels=3)
     assert len(losses) == 6 and losses[-1] < losses[0]
     assert float(runner.alg.actor.distribution.log_std.exp()) == pytest.approx(0.25)
+    # DAgger: the clone drives, the planner labels; the clone's own moves are not the labels
+    dagger = collect_demonstrations(env, 1, learner=runner.alg.actor)
+    assert dagger["actions"].shape == (4, 6) and dagger["states"].shape == (4, 51, 55, 30)
+    assert not np.allclose(dagger["proprio"][1:], demos["proprio"][1:])
 
 
 def test_ablation_switches():

@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import os
 import signal
-import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -59,22 +58,17 @@ class Window:
     notes: list[str] = field(default_factory=list)
 
 
-def _open_hub(port: int) -> zenoh.Session:
-    """The hub session, opened from a SCHED_FIFO thread so Zenoh's own threads inherit it (the
-    proxy is part of the "network" and must not add scheduling delay of its own)."""
-    out: list = []
-
-    def opener() -> None:
-        try:
-            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(10))
-        except OSError:
-            pass  # not root: normal scheduling
-        out.append(bus.open_session(listen=[bus.endpoint(port)], mode="router"))
-
-    t = threading.Thread(target=opener)
-    t.start()
-    t.join()
-    return out[0]
+def _realtime_main_thread() -> tuple[int, os.sched_param] | None:
+    """Put the test process's main thread (and so every thread and Zenoh worker it starts, the
+    hub and the proxy among them) at SCHED_FIFO 10: the proxy is part of the "network" and must
+    not add scheduling delay of its own on a loaded machine. Returns what to restore (None when
+    not permitted)."""
+    before = os.sched_getscheduler(0), os.sched_getparam(0)
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(10))
+    except OSError:
+        return None
+    return before
 
 
 class Bench:
@@ -83,18 +77,20 @@ class Bench:
     def __init__(self, root: Path, port: int = HUB_PORT) -> None:
         self.root = root
         self.endpoint = bus.endpoint(port)
-        self.hub = _open_hub(port)
+        self._sched = _realtime_main_thread()
+        self.hub = bus.open_session(listen=[self.endpoint], mode="router")
         self.twin = Twin(self.endpoint, TWIN_NS, root / "twin.log")
         self.checker = CommandChecker()
         self.proxy = ChaosProxy(self.hub, TWIN_NS, RUNTIME_NS, on_command=self._on_command).start()
         self._watch = bus.LivelinessWatcher(self.hub, Keys(RUNTIME_NS))
         self._runs = 0
         ok = self._watch.wait("fr3_driver", timeout_s=90) and self._watch.wait("scanner_driver", timeout_s=90)
-        if not ok or not self._steady_joint_states():
+        if not ok:
             self.close()
             raise RuntimeError(f"the twin did not come up; see {root / 'twin.log'}")
+        self.steady = self._steady_joint_states()  # best effort: a starved start is retried per run
 
-    def _steady_joint_states(self, window_s: float = 1.5, gap_s: float = 0.02, timeout_s: float = 60.0) -> bool:
+    def _steady_joint_states(self, window_s: float = 1.0, gap_s: float = 0.04, timeout_s: float = 20.0) -> bool:
         """Wait until the twin's joint states have flowed for ``window_s`` with no gap over
         ``gap_s`` (its first seconds after start-up have long pauses)."""
         stamps: list[int] = []
@@ -147,6 +143,8 @@ class Bench:
         self.proxy.close()
         self.twin.stop()
         self.hub.close()
+        if self._sched is not None:
+            os.sched_setscheduler(0, *self._sched)
 
 
 class Run:

@@ -61,6 +61,19 @@ def wait_until(pred, timeout_s: float, poll_s: float = 0.02) -> bool:
         time.sleep(poll_s)
 
 
+def _normal_scheduling() -> None:
+    """In the child before exec: back to SCHED_OTHER (the test process may run at SCHED_FIFO);
+    the runtime raises its own control tick as its config says."""
+    os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+    _die_with_parent()
+
+
+def _die_with_parent() -> None:
+    """In the child before exec: SIGTERM when the test process dies (no orphaned twin)."""
+    import ctypes
+    ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+
+
 class Twin:
     """The twin node (``python -m oralscan.sim_twin.node``) connected to the hub.
 
@@ -74,7 +87,8 @@ class Twin:
         self._log = open(log, "w")
         self.proc = subprocess.Popen(
             ["chrt", "-f", "10", sys.executable, "-m", "oralscan.sim_twin.node", "--connect", hub, "--namespace", namespace,
-             "--jaw", "held-out:0"], stdout=self._log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL)
+             "--jaw", "held-out:0"], stdout=self._log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
+            preexec_fn=_die_with_parent)
 
     def stop(self) -> None:
         """SIGTERM, then SIGKILL after 15 s."""
@@ -88,13 +102,16 @@ class Twin:
         self._log.close()
 
 
-def runtime_config_file(path: Path, namespace: str, connect: str, *, staleness: dict[str, float] | None = None) -> Path:
-    """The shipped twin config with the ``[bus]`` table replaced: ``namespace``, connect to the
-    hub, listen nowhere. Returns ``path``."""
+def runtime_config_file(path: Path, namespace: str, connect: str, mode: str = "client") -> Path:
+    """The shipped twin config with the ``[bus]`` table replaced: ``namespace``, a ``mode``
+    session connected to the hub, listening nowhere. Returns ``path``.
+
+    A client, because the hub is a router: it forwards between its clients and the twin (a peer),
+    whereas two peers behind a router are expected to reach each other directly."""
     text = (CONFIG_DIR / "twin.toml").read_text()
     start = text.index("[bus]")
     end = text.index("\n[", start + 1)
-    bus_table = (f'[bus]\nnamespace = "{namespace}"\nmode = "peer"\nlisten = []\n'
+    bus_table = (f'[bus]\nnamespace = "{namespace}"\nmode = "{mode}"\nlisten = []\n'
                  f'connect = ["{connect}"]\n')
     path.write_text(text[:start] + bus_table + text[end:])
     return path
@@ -125,7 +142,8 @@ class RuntimeProcess:
             cmd = [sys.executable, str(HERE / "runtime_proc.py"), "--config", str(config), "--runs",
                    str(run_root), "--horizon", str(horizon), "--fault-policy", fault_policy]
         self._log = open(run_root / "runtime.log", "w")
-        self.proc = subprocess.Popen(cmd, stdout=self._log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL)
+        self.proc = subprocess.Popen(cmd, stdout=self._log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
+                                     preexec_fn=_normal_scheduling)
 
     @property
     def run_dir(self) -> Path | None:
@@ -155,7 +173,10 @@ class RuntimeProcess:
         p = None if d is None else d / "runtime_summary.json"
         if p is None or not p.exists():
             return {}
-        return json.loads(p.read_text().replace("NaN", "null"))
+        try:
+            return json.loads(p.read_text().replace("NaN", "null"))
+        except json.JSONDecodeError:
+            return {}  # cut short (e.g. written to a full disk)
 
     def log_text(self) -> str:
         p = self.run_root / "runtime.log"

@@ -1,0 +1,274 @@
+"""Soak run: the runtime scanning the twin continuously, with memory, CPU, jitter and faults over time.
+
+    .venv/bin/python benchmarks/soak.py --minutes 30            # the full soak (issue 9, item 5)
+    .venv/bin/python benchmarks/soak.py --minutes 3 --out soak.json
+
+Processes (loopback, multicast scouting off): a Zenoh router in this process (port ``--port``);
+the twin (``python -m oralscan.sim_twin.node``, a peer connected to it, at SCHED_FIFO 10 when
+allowed, as the FR3 driver unit runs); the runtime (``oralscan-runtime --robot fr3`` in serve
+mode, a client of the router; control tick at SCHED_FIFO 20). This script starts a scan with the
+``scan/start`` query, waits for it to end (done → retract → idle), resets after a fault
+(``reset`` query) and starts the next, until the time is up; then SIGTERM.
+
+Every ``--every`` seconds it prints one line: scans finished, faults (by rule), RSS and CPU of
+the runtime and the twin, the jitter of the runtime's ``joint_command`` stream as it arrives on the
+bus (inter-arrival time minus the 10 ms period: median, p99, max), and the runtime's own counters
+from its status (control overruns, rejected messages, dropped depth frames). At the end: the RSS
+slope over the run after warm-up (MB per hour; "no growth" when |slope| × 30 min < 5 MB) and the
+runtime's final ``runtime_summary.json`` control timing.
+"""
+
+from __future__ import annotations
+
+import argparse
+import collections
+import json
+import os
+import signal
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+from oralscan.drivers import bus, protocol
+from oralscan.drivers.protocol import Keys, ProtocolError
+from oralscan.runtime.runtime_config import CONFIG_DIR
+
+STATES = {0: "idle", 1: "approach", 2: "scanning", 3: "done", 4: "fault", 5: "retract"}
+NS = "oralscan"
+PERIOD_S = 0.01
+GROWTH_LIMIT_MB = 5.0   # per 30 min
+
+
+def _proc_sample(pid: int) -> tuple[float, float]:
+    """(RSS MB, CPU seconds so far) of a process from /proc."""
+    with open(f"/proc/{pid}/stat") as f:
+        fields = f.read().rsplit(")", 1)[1].split()
+    cpu = (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+    with open(f"/proc/{pid}/status") as f:
+        rss = next(int(line.split()[1]) for line in f if line.startswith("VmRSS:")) / 1024.0
+    return rss, cpu
+
+
+class Observer:
+    """Status, safety events and command arrivals of the runtime (Zenoh callbacks only append)."""
+
+    def __init__(self, session, keys: Keys) -> None:
+        self.lock = threading.Lock()
+        self.status = None
+        self.faults: collections.Counter[str] = collections.Counter()
+        self.arrivals: list[int] = []
+        self._subs = [
+            bus.subscribe(session, keys.status, protocol.RUNTIME_STATUS, self._on_status),
+            bus.subscribe(session, keys.safety_event, protocol.SAFETY_EVENT, self._on_event),
+            bus.subscribe(session, keys.joint_command, protocol.JOINT_STATE, self._on_command),
+        ]
+
+    def _on_status(self, r: bus.Received) -> None:
+        try:
+            m = r.decode()
+        except ProtocolError:
+            return
+        with self.lock:
+            self.status = m
+
+    def _on_event(self, r: bus.Received) -> None:
+        try:
+            m = r.decode()
+        except ProtocolError:
+            return
+        if int(m.reaction) >= 2:
+            with self.lock:
+                self.faults[m.rule_name] += 1
+
+    def _on_command(self, r: bus.Received) -> None:
+        with self.lock:
+            self.arrivals.append(r.recv_ns)
+
+    def take_arrivals(self) -> list[int]:
+        with self.lock:
+            out, self.arrivals = self.arrivals, self.arrivals[-1:]
+        return out
+
+    def state(self) -> str | None:
+        with self.lock:
+            return None if self.status is None else STATES.get(int(self.status.state))
+
+    def close(self) -> None:
+        for s in self._subs:
+            s.undeclare()
+
+
+def _config(path: Path, endpoint: str, horizon: int) -> Path:
+    text = (CONFIG_DIR / "twin.toml").read_text()
+    start = text.index("[bus]")
+    end = text.index("\n[", start + 1)
+    text = (text[:start] + f'[bus]\nnamespace = "{NS}"\nmode = "client"\nlisten = []\nconnect = ["{endpoint}"]\n'
+            + text[end:]).replace("[control]\n", "[control]\nrealtime_priority = 20\n", 1)
+    text = text.replace("[session]\nhorizon = 150", f"[session]\nhorizon = {horizon}")
+    path.write_text(text)
+    return path
+
+
+def _query(session, key: str) -> str:
+    try:
+        replies = bus.request(session, key, protocol.RUNTIME_STATUS, protocol.make(protocol.STRING, data="{}"),
+                              timeout_s=3.0)
+    except ProtocolError as exc:
+        return f"error: {exc}"
+    return STATES.get(int(replies[0].state), "?") if replies else "no reply"
+
+
+def _jitter_ms(arrivals: list[int]) -> tuple[float, float, float]:
+    if len(arrivals) < 3:
+        return float("nan"), float("nan"), float("nan")
+    d = np.abs(np.diff(np.asarray(arrivals, dtype=np.int64)) * 1e-9 - PERIOD_S) * 1e3
+    return float(np.median(d)), float(np.percentile(d, 99)), float(d.max())
+
+
+def main() -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--minutes", type=float, default=30.0, help="how long to scan (default 30)")
+    p.add_argument("--every", type=float, default=10.0, help="seconds between report lines")
+    p.add_argument("--port", type=int, default=7590, help="router port on 127.0.0.1")
+    p.add_argument("--horizon", type=int, default=150, help="decisions per scan")
+    p.add_argument("--runs", type=Path, default=None, help="run folders (default: a temporary folder)")
+    p.add_argument("--out", type=Path, default=None, help="write the samples and the verdict as JSON")
+    args = p.parse_args()
+
+    work = Path(tempfile.mkdtemp(prefix="oralscan_soak_"))
+    runs = args.runs or work / "runs"
+    endpoint = bus.endpoint(args.port)
+    keys = Keys(NS)
+    hub = bus.open_session(listen=[endpoint], mode="router")
+    twin_cmd = [sys.executable, "-m", "oralscan.sim_twin.node", "--connect", endpoint, "--namespace", NS]
+    if os.geteuid() == 0:
+        twin_cmd = ["chrt", "-f", "10", *twin_cmd]
+    logs = [open(work / "twin.log", "w"), open(work / "runtime.log", "w")]
+    twin = subprocess.Popen(twin_cmd, stdout=logs[0], stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL)
+    watcher = bus.LivelinessWatcher(hub, keys)
+    if not (watcher.wait("fr3_driver", timeout_s=90) and watcher.wait("scanner_driver", timeout_s=90)):
+        print("the twin did not come up", file=sys.stderr)
+        twin.kill()
+        return 2
+    time.sleep(3.0)  # the twin's first seconds have long pauses
+    runtime = subprocess.Popen(
+        [str(Path(sys.executable).parent / "oralscan-runtime"), "--robot", "fr3", "--config",
+         str(_config(work / "runtime.toml", endpoint, args.horizon)), "--runs", str(runs), "--quiet"],
+        stdout=logs[1], stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL)
+    obs = Observer(hub, keys)
+    watcher.wait("runtime", timeout_s=60)
+    time.sleep(1.0)
+
+    samples = []
+    scans = 0      # scans that ended (finished or faulted and reset)
+    resets = 0
+    t_start = time.monotonic()
+    t_end = t_start + args.minutes * 60.0
+    next_report = t_start + args.every
+    cpu0 = {"runtime": _proc_sample(runtime.pid)[1], "twin": _proc_sample(twin.pid)[1]}
+    last_cpu, last_t = dict(cpu0), time.monotonic()
+    phase, t_phase = "start", time.monotonic()
+    print(f"soak: {args.minutes} min, runs in {runs}, logs in {work}")
+    print(" t_s  scans faults  rt_RSS_MB twin_RSS_MB rt_CPU% twin_CPU%  jit_p50 jit_p99 jit_max_ms  "
+          "overruns rejected depth_dropped")
+    try:
+        while time.monotonic() < t_end and runtime.poll() is None:
+            state = obs.state()
+            if phase == "start":
+                if _query(hub, keys.scan_start) == "idle":
+                    phase, t_phase = "wait_busy", time.monotonic()
+            elif phase == "wait_busy":
+                if state not in (None, "idle"):
+                    phase = "busy"
+                elif time.monotonic() - t_phase > 10.0:
+                    phase = "start"          # the start was refused or lost: ask again
+            if state == "fault" and phase == "busy":
+                time.sleep(1.0)
+                if _query(hub, keys.reset) != "error":
+                    resets += 1
+                    phase = "recovering"
+            elif state == "idle" and phase in ("busy", "recovering"):
+                scans += 1
+                phase = "start"
+            now = time.monotonic()
+            if now >= next_report:
+                next_report += args.every
+                rss = {"runtime": _proc_sample(runtime.pid)[0], "twin": _proc_sample(twin.pid)[0]}
+                cpu = {"runtime": _proc_sample(runtime.pid)[1], "twin": _proc_sample(twin.pid)[1]}
+                pct = {k: 100.0 * (cpu[k] - last_cpu[k]) / (now - last_t) for k in cpu}
+                last_cpu, last_t = cpu, now
+                j = _jitter_ms(obs.take_arrivals())
+                st = obs.status
+                with obs.lock:
+                    faults = dict(obs.faults)
+                s = {"t_s": now - t_start, "scans": scans, "resets": resets, "faults": faults,
+                     "rss_mb": rss, "cpu_pct": pct, "jitter_ms": {"p50": j[0], "p99": j[1], "max": j[2]},
+                     "overruns": int(st.control_overruns) if st else None,
+                     "messages_rejected": int(st.messages_rejected) if st else None,
+                     "depth_frames_dropped": int(st.depth_frames_dropped) if st else None}
+                samples.append(s)
+                print(f"{s['t_s']:5.0f} {scans:5d} {sum(faults.values()):6d}  {rss['runtime']:9.1f} "
+                      f"{rss['twin']:11.1f} {pct['runtime']:7.1f} {pct['twin']:9.1f}  {j[0]:7.2f} {j[1]:7.2f} "
+                      f"{j[2]:10.2f}  {s['overruns']} {s['messages_rejected']} {s['depth_frames_dropped']}",
+                      flush=True)
+            time.sleep(0.2)
+    finally:
+        if runtime.poll() is None:
+            runtime.send_signal(signal.SIGTERM)
+            try:
+                runtime.wait(timeout=30)
+            except subprocess.TimeoutExpired:
+                runtime.kill()
+                runtime.wait()
+        obs.close()
+        watcher.close()
+        twin.send_signal(signal.SIGTERM)
+        try:
+            twin.wait(timeout=15)
+        except subprocess.TimeoutExpired:
+            twin.kill()
+            twin.wait()
+        hub.close()
+        for f in logs:
+            f.close()
+
+    verdict = _verdict(samples)
+    summaries = sorted(runs.glob("*/runtime_summary.json"))
+    control = json.loads(summaries[-1].read_text().replace("NaN", "null")).get("control", {}) if summaries else {}
+    print(f"\nscans finished {scans}, resets {resets}, faults by rule {samples[-1]['faults'] if samples else {}}")
+    for name, v in verdict.items():
+        print(f"{name}: RSS {v['first_mb']:.1f} → {v['last_mb']:.1f} MB, slope {v['slope_mb_per_h']:+.1f} MB/h "
+              f"→ {v['growth']}")
+    if control:
+        lat = control.get("lateness", {})
+        print(f"runtime control: {control.get('ticks')} ticks, overruns {control.get('overruns')}, lateness "
+              f"p50/p99/max {lat.get('p50_ms')}/{lat.get('p99_ms')}/{lat.get('max_ms')} ms")
+    if args.out is not None:
+        args.out.write_text(json.dumps({"samples": samples, "verdict": verdict, "control": control,
+                                        "scans": scans, "resets": resets}, indent=2))
+    return 0
+
+
+def _verdict(samples: list[dict]) -> dict[str, dict]:
+    """RSS slope per process after the first 20 % of the run (warm-up)."""
+    out = {}
+    if len(samples) < 4:
+        return out
+    keep = samples[len(samples) // 5:]
+    t = np.array([s["t_s"] for s in keep]) / 3600.0
+    for name in ("runtime", "twin"):
+        rss = np.array([s["rss_mb"][name] for s in keep])
+        slope = float(np.polyfit(t, rss, 1)[0])
+        out[name] = {"first_mb": float(samples[0]["rss_mb"][name]), "last_mb": float(samples[-1]["rss_mb"][name]),
+                     "slope_mb_per_h": slope,
+                     "growth": "no growth" if abs(slope) * 0.5 < GROWTH_LIMIT_MB else "GROWS"}
+    return out
+
+
+if __name__ == "__main__":
+    sys.exit(main())
