@@ -24,6 +24,7 @@ import argparse
 import collections
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -108,7 +109,11 @@ def _config(path: Path, endpoint: str, horizon: int) -> Path:
     start = text.index("[bus]")
     end = text.index("\n[", start + 1)
     text = (text[:start] + f'[bus]\nnamespace = "{NS}"\nmode = "client"\nlisten = []\nconnect = ["{endpoint}"]\n'
-            + text[end:]).replace("[control]\n", "[control]\nrealtime_priority = 20\n", 1)
+            + text[end:])
+    if re.search(r"^realtime_priority\s*=", text, flags=re.M):
+        text = re.sub(r"^realtime_priority\s*=.*$", "realtime_priority = 20", text, count=1, flags=re.M)
+    else:
+        text = text.replace("[control]\n", "[control]\nrealtime_priority = 20\n", 1)
     text = text.replace("[session]\nhorizon = 150", f"[session]\nhorizon = {horizon}")
     path.write_text(text)
     return path

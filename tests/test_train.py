@@ -109,3 +109,27 @@ def test_ablation_switches():
     assert cfg.num_envs == 3 and cfg.max_iterations == 7
     default = config_from_args(_parser().parse_args(["--out", "x", "--config", "policy_models/configs/train.toml"]))
     assert default.env.memory_encoding == "tristate" and default.curriculum.enabled and default.bc.enabled
+
+
+WEIGHTS = Path(__file__).resolve().parents[1] / "policy_models" / "weights"
+
+
+def test_shipped_policy_holds_its_recorded_coverage():
+    """CI guard: the shipped policy on its two CI held-out jaws stays within the stated margin
+    of the coverage recorded when it was shipped (policy_models/weights/roboralscan.json)."""
+    import json
+
+    from oralscan.sim_twin.jaws import HELD_OUT_SEEDS, generate_jaw
+    from oralscan.sim_twin.rollout import LockstepRollout
+
+    record = json.loads((WEIGHTS / "roboralscan.json").read_text())
+    ci = record["ci_check"]
+    policy = OnnxPolicy(WEIGHTS / "roboralscan.onnx")
+    assert policy.metadata["oralscan.training_config_hash"] == record["training_config_hash"]
+    for jaw in ci["jaws"]:
+        assert jaw["seed"] in HELD_OUT_SEEDS
+        cfg = RolloutConfig(session=SessionConfig(horizon=ci["horizon"]), coverage=CoverageConfig(gate="none"),
+                            seed=jaw["noise_seed"])
+        m = LockstepRollout(generate_jaw(jaw["seed"], "lower"), cfg).run(policy).metrics
+        assert 100 * m.avg_coverage >= jaw["avg_cov"] - ci["margin_pct"], (jaw, m.avg_coverage)
+        assert 100 * m.q10 >= jaw["q10"] - ci["margin_pct"], (jaw, m.q10)

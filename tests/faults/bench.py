@@ -17,6 +17,7 @@ runtime published (their stamps are the control tick that decided), the runtime'
 from __future__ import annotations
 
 import os
+import re
 import signal
 import time
 from dataclasses import dataclass, field
@@ -112,7 +113,11 @@ class Bench:
     def config(self, namespace: str, **tables: dict) -> Path:
         """A runtime config for ``namespace`` on the hub, control tick at SCHED_FIFO."""
         path = runtime_config_file(self.root / f"runtime_{namespace}_{self._runs}.toml", namespace, self.endpoint)
-        text = path.read_text().replace("[control]\n", f"[control]\nrealtime_priority = {RT_PRIORITY}\n", 1)
+        text = path.read_text()
+        if re.search(r"^realtime_priority\s*=", text, flags=re.M):
+            text = re.sub(r"^realtime_priority\s*=.*$", f"realtime_priority = {RT_PRIORITY}", text, count=1, flags=re.M)
+        else:
+            text = text.replace("[control]\n", f"[control]\nrealtime_priority = {RT_PRIORITY}\n", 1)
         for table, values in tables.items():
             body = "".join(f"{k} = {v!r}\n".replace("'", '"') for k, v in values.items())
             text += f"\n[{table}]\n{body}"

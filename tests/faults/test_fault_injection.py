@@ -280,6 +280,22 @@ BUG_INTRUDER = ("nothing checks who publishes joint_command without access contr
                 "commanded, does not notice a second publisher")
 
 
+def _intrude(bench, run, q, duration_s: float, future_stamp: bool) -> int:
+    """Stream in-limit commands toward ``q`` on the driver's joint_command key at 100 Hz (and,
+    with ``future_stamp``, one last command stamped an hour ahead). Returns the start (ns)."""
+    pub = bus.Publisher(bench.hub, Keys(TWIN_NS).joint_command, protocol.JOINT_STATE)
+    t0 = time.time_ns()
+    end = time.monotonic() + duration_s
+    while time.monotonic() < end:
+        pub.put(protocol.joint_state(time.time_ns(), q, np.zeros(7)))
+        time.sleep(0.01)
+    if future_stamp:
+        pub.put(protocol.joint_state(time.time_ns() + 3600 * 10**9, q, np.zeros(7)))
+    time.sleep(1.0)
+    pub.close()
+    return t0
+
+
 @pytest.mark.slow
 @pytest.mark.xfail(strict=True, reason=BUG_INTRUDER)
 def test_second_publisher_on_joint_command_is_noticed(bench):
@@ -291,28 +307,47 @@ def test_second_publisher_on_joint_command_is_noticed(bench):
     tracking error or on a joint_command it did not send."""
     T = _node("test_second_publisher_on_joint_command_is_noticed")
     run = bench.scanning_run("intruder")
-    keys = Keys(TWIN_NS)
     try:
         q = run.monitor.arm[-1][1] + np.array([0.1, 0.0, 0.0, 0.0, 0.0, 0.0, 0.1])
-        pub = bus.Publisher(bench.hub, keys.joint_command, protocol.JOINT_STATE)
-        t0 = time.time_ns()
-        end = time.monotonic() + 1.5
-        while time.monotonic() < end:
-            pub.put(protocol.joint_state(time.time_ns(), q, np.zeros(7)))
-            time.sleep(0.01)
-        # one command stamped an hour ahead: the driver now refuses every runtime command as older
-        pub.put(protocol.joint_state(time.time_ns() + 3600 * 10**9, q, np.zeros(7)))
-        time.sleep(1.0)
-        pub.close()
-        run.observe("second publisher on joint_command (1.5 s at 100 Hz, then one stamped +1 h)", t0, 0.5,
+        t0 = _intrude(bench, run, q, 1.5, future_stamp=False)
+        run.observe("second publisher on joint_command (1.5 s at 100 Hz, 0.1 rad away)", t0, 0.3,
                     expected="FAULT (foreign command / tracking error)",
                     rules=("external_fault", "command_rejected_repeatedly"), deadline_ms=None, test=T,
                     bug=BUG_INTRUDER)
     finally:
         run.abort()
     rows = [run.evaluate(w) for w in run.windows]
-    rows[-1].notes.append(f"driver saw {run.monitor.driver_commands} commands in all")
+    rows[-1].notes.append(f"the driver received {run.monitor.driver_commands} commands, the runtime sent "
+                          f"{run.checker.count}")
     _assert_rows(run, rows)
+
+
+@pytest.mark.slow
+@pytest.mark.xfail(strict=True, reason=BUG_INTRUDER)
+def test_future_stamped_foreign_command_is_noticed(tmp_path):
+    """One foreign command stamped an hour ahead: the FR3 driver then refuses every runtime
+    command as older than the last applied one, for as long as its motion runs (it outlives
+    runtime restarts; only a new motion resets it), and the arm brakes on the setpoint timeout.
+    The runtime keeps scanning as if commanding. Its own bench: the driver stays poisoned."""
+    from bench import Bench
+
+    T = _node("test_future_stamped_foreign_command_is_noticed")
+    own = Bench(tmp_path / "own", port=7581)
+    try:
+        run = own.scanning_run("intruder_future")
+        try:
+            q = run.monitor.arm[-1][1]
+            t0 = _intrude(own, run, q, 0.05, future_stamp=True)
+            run.observe("one foreign joint_command stamped +1 h", t0, 1.0,
+                        expected="FAULT (commands refused by the driver)",
+                        rules=("external_fault", "command_rejected_repeatedly"), deadline_ms=None, test=T,
+                        bug=BUG_INTRUDER)
+        finally:
+            run.abort()
+        rows = [run.evaluate(w) for w in run.windows]
+        _assert_rows(run, rows)
+    finally:
+        own.close()
 
 
 @pytest.mark.slow
