@@ -528,6 +528,9 @@ class RuntimeService:
             if decision.resync_follower or not self._seeded:
                 follower.reset(cmd.q, cmd.dq, cmd.ddq)
                 self._seeded = True
+                # a held or re-seeded arm did not follow the Cartesian setpoint: restart it from
+                # the measured TCP, or it runs ahead and every later proposal is too fast
+                self._T_sp = None
             self._publish("command", protocol.joint_state(now, cmd.q, cmd.dq), now)
             self._commands_sent += 1
         for ev in decision.events:

@@ -23,8 +23,6 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import zenoh
-
 from oralscan.drivers import bus, protocol
 from oralscan.drivers.protocol import Keys
 from oralscan.runtime.recorder import RecordingError, read_messages

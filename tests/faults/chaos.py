@@ -28,10 +28,10 @@ from typing import Callable
 import numpy as np
 import zenoh
 
-from oralscan.drivers import bus, protocol
+from oralscan.drivers import protocol
 from oralscan.drivers.protocol import Keys
 
-__all__ = ["DRIVER_TO_RUNTIME", "RUNTIME_TO_DRIVER", "Fault", "Forward", "Drop", "Stall", "Delay",
+__all__ = ["DRIVER_TO_RUNTIME", "RUNTIME_TO_DRIVER", "Fault", "Drop", "Stall", "Delay",
            "Duplicate", "Reorder", "Freeze", "Garbage", "AllNanDepth", "DropEvery", "ChaosProxy"]
 
 DRIVER_TO_RUNTIME = ("joint_states", "arm_status", "depth", "camera_info", "contact")
@@ -50,10 +50,6 @@ class Fault:
     def apply(self, payload: bytes) -> Out:
         """The (delay s, payload) pairs to forward for ``payload``."""
         return [(0.0, payload)]
-
-
-class Forward(Fault):
-    """Pass every sample through unchanged (the explicit no-fault)."""
 
 
 class Drop(Fault):
@@ -172,7 +168,6 @@ class _Route:
     stream: str
     publisher: zenoh.Publisher
     typename: str
-    forwarded: int = 0
     last_forward_ns: int | None = None
 
 
@@ -267,10 +262,6 @@ class ChaosProxy:
         """When the newest sample of ``stream`` was forwarded (ns), None before the first."""
         return self._routes[stream].last_forward_ns
 
-    def forwarded(self, stream: str) -> int:
-        """Samples of ``stream`` forwarded so far."""
-        return self._routes[stream].forwarded
-
     def kill_driver(self, node: str, *streams: str) -> int:
         """Simulate a killed driver: its token vanishes on the runtime side and ``streams`` go
         silent. Returns the time (ns) the token was undeclared."""
@@ -289,12 +280,6 @@ class ChaosProxy:
         with self._lock:
             self._killed.discard(node)
         self._push(0, "__alive__", node.encode(), zenoh.Encoding.ZENOH_BYTES)
-
-    def send(self, stream: str, payload: bytes, typename: str | None = None) -> None:
-        """Publish ``payload`` on the runtime side's ``stream`` key (forged or malformed input)."""
-        key = getattr(self.runtime_keys, stream)
-        enc = bus.encoding_for(typename or protocol.TOPIC_TYPES[stream])
-        self._z.put(key, payload, encoding=enc)
 
     # -- internals -----------------------------------------------------------------------
     def _callback(self, stream: str):
@@ -318,7 +303,6 @@ class ChaosProxy:
     def _forward(self, stream: str, pub: zenoh.Publisher, data: bytes, enc: zenoh.Encoding, now: int) -> None:
         pub.put(data, encoding=enc)
         route = self._routes[stream]
-        route.forwarded += 1
         route.last_forward_ns = now
         if stream == "joint_command" and self._on_command is not None:
             self._on_command(data, now)

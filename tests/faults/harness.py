@@ -26,7 +26,7 @@ import subprocess
 import sys
 import threading
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -364,10 +364,6 @@ class Monitor:
     def state(self) -> str | None:
         with self._lock:
             return self.states[-1][1] if self.states else None
-
-    def first_state_since(self, state: str, since_ns: int) -> int | None:
-        with self._lock:
-            return next((t for t, s, _ in self.states if s == state and t >= since_ns), None)
 
     def events_since(self, since_ns: int, rules: tuple[str, ...] | None = None) -> list[Event]:
         with self._lock:

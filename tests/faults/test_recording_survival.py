@@ -13,7 +13,6 @@ proxy): what the driver receives is exactly what the runtime sent.
 
 from __future__ import annotations
 
-import os
 import shutil
 import signal
 import subprocess
@@ -31,7 +30,7 @@ from report import ROWS, Row
 
 pytestmark = pytest.mark.timeout(300)
 FLUSH_S = 0.5            # [recording.mcap].flush_interval_s
-STREAMER_TIMEOUT_MS = 50.0
+REST_DQ = 0.01         # rad/s: "at rest" for the PD-held twin arm (measured residual motion)
 
 
 def _node(name: str) -> str:
@@ -44,14 +43,14 @@ def _mcap(run) -> Path:
 
 def _stop_row(run, fault: str, expected: str, t_sig: int, test: str) -> tuple[Row, float | None]:
     """The row of a signal: how long until the arm was at rest (ms), from the measured states."""
-    rest = wait_until(lambda: run.monitor.arm_at_rest(t_sig + int(0.2e9)), 10.0)
+    rest = wait_until(lambda: run.monitor.arm_at_rest(t_sig + int(0.2e9), dq_tol=REST_DQ), 10.0)
     at_rest_ms = None
     if rest:
-        moving = [s for s in run.monitor.arm if s[0] >= t_sig and max(abs(s[2])) >= 1e-3]
+        moving = [s for s in run.monitor.arm if s[0] >= t_sig and max(abs(s[2])) >= REST_DQ]
         at_rest_ms = ((moving[-1][0] if moving else t_sig) - t_sig) * 1e-6
     row = Row(fault, expected, deadline_ms=None, latency_ms=at_rest_ms,
               violations=len(run.checker.violations), test=test)
-    row.notes.append("latency column = signal → last measured |dq| ≥ 1e-3 rad/s (0: the arm stood still "
+    row.notes.append("latency column = signal → last measured |dq| ≥ 0.01 rad/s (0: the arm stood still "
                      "between targets at the signal)")
     return row, at_rest_ms
 
