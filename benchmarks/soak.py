@@ -177,7 +177,7 @@ def main() -> int:
     next_report = t_start + args.every
     cpu0 = {"runtime": _proc_sample(runtime.pid)[1], "twin": _proc_sample(twin.pid)[1]}
     last_cpu, last_t = dict(cpu0), time.monotonic()
-    phase, t_phase = "start", time.monotonic()
+    phase, t_phase, t_reset = "start", time.monotonic(), 0.0
     print(f"soak: {args.minutes} min, runs in {runs}, logs in {work}")
     print(" t_s  scans faults  rt_RSS_MB twin_RSS_MB rt_CPU% twin_CPU%  jit_p50 jit_p99 jit_max_ms  "
           "overruns rejected depth_dropped")
@@ -192,9 +192,11 @@ def main() -> int:
                     phase = "busy"
                 elif time.monotonic() - t_phase > 10.0:
                     phase = "start"          # the start was refused or lost: ask again
-            if state == "fault" and phase == "busy":
-                time.sleep(1.0)
-                if _query(hub, keys.reset) != "error":
+            if state == "fault" and phase in ("busy", "recovering", "wait_busy") \
+                    and time.monotonic() - t_reset > 2.0:
+                time.sleep(1.0)                   # let the brake finish, then acknowledge
+                t_reset = time.monotonic()
+                if not _query(hub, keys.reset).startswith(("error", "no reply")):
                     resets += 1
                     phase = "recovering"
             elif state == "idle" and phase in ("busy", "recovering"):

@@ -315,24 +315,26 @@ def _warm_start(actor_model, env: ScanEnv, cfg: TrainConfig, clone: bool, progre
     """Behaviour cloning (when ``clone``) then ``dagger_rounds`` DAgger rounds; returns a summary."""
     bc, tb = cfg.bc, time.perf_counter()
     summary: dict[str, Any] = {"demo_steps": 0, "rounds": []}
+
+    def done(kind: str, new: dict[str, np.ndarray], losses: list[float]) -> None:
+        rd = {"kind": kind, "steps": int(len(new["actions"])), "driver_c_bar": float(new["c_bar"].mean()),
+              "losses": losses}
+        summary["rounds"].append(rd)
+        if progress:
+            print(f"[bc] {kind}: {rd['steps']} steps, driver c̄ {rd['driver_c_bar']:.3f}, "
+                  f"MSE per epoch {[round(v, 4) for v in losses]}, {time.perf_counter() - tb:.0f} s", flush=True)
+
     data = None
     if clone:
         data = collect_demonstrations(env, bc.episodes)
-        losses = behaviour_cloning(actor_model, data, bc, cfg.env.channels, cfg.seed)
-        summary["rounds"].append({"kind": "bc", "steps": int(len(data["actions"])),
-                                  "driver_c_bar": float(data["c_bar"].mean()), "losses": losses})
+        done("bc", data, behaviour_cloning(actor_model, data, bc, cfg.env.channels, cfg.seed))
     for r in range(bc.dagger_rounds):
         new = collect_demonstrations(env, bc.dagger_episodes, learner=actor_model)
         data = new if data is None else _concat(data, new)
-        losses = behaviour_cloning(actor_model, data, bc, cfg.env.channels, cfg.seed + r + 1, epochs=bc.dagger_epochs)
-        summary["rounds"].append({"kind": f"dagger{r + 1}", "steps": int(len(new["actions"])),
-                                  "driver_c_bar": float(new["c_bar"].mean()), "losses": losses})
+        done(f"dagger{r + 1}", new,
+             behaviour_cloning(actor_model, data, bc, cfg.env.channels, cfg.seed + r + 1, epochs=bc.dagger_epochs))
     summary["demo_steps"] = 0 if data is None else int(len(data["actions"]))
     summary["wall_s"] = time.perf_counter() - tb
-    if progress:
-        for rd in summary["rounds"]:
-            print(f"[bc] {rd['kind']}: {rd['steps']} steps, driver c̄ {rd['driver_c_bar']:.3f}, "
-                  f"MSE per epoch {[round(v, 4) for v in rd['losses']]}", flush=True)
     return summary
 
 
@@ -366,6 +368,7 @@ def train(cfg: TrainConfig, out: Path, resume: Path | None = None, export: bool 
             _load_actor(alg.actor, init)
         if cfg.bc.enabled:
             counters["bc"] = _warm_start(alg.actor, env.envs[0], cfg, init is None, progress)
+            (out / "checkpoints").mkdir(parents=True, exist_ok=True)
             save_checkpoint(out / "checkpoints" / "policy_bc.pt", to_actor_critic(alg.actor, alg.critic), to_dict(cfg),
                             f"bc-dense-sweep-{counters['bc']['demo_steps']}steps")
             env.envs[0].reset()

@@ -437,7 +437,7 @@ class LiveView:
                 self._last_event = f"{msg.rule_name} ({reaction}): {msg.detail}"
         if events and self._last_status is not None:
             self._publish_status(self._last_status, events[-1].recv_ns)
-        if self._cloud_dirty and now_s >= self._next_cloud:
+        if self._cloud_dirty and now_s >= self._next_cloud and self._cloud_watched():
             self._next_cloud = now_s + 1.0 / self.cfg.cloud_rate_hz
             self._cloud_dirty = False
             self._publish_cloud(self._cloud_pending)
@@ -488,9 +488,12 @@ class LiveView:
             "per_tooth": [{"tooth": int(t), "coverage": float(c)} for t, c in zip(tc.tooth_ids, cov)],
         }, log_time=recv_ns)
 
+    def _cloud_watched(self) -> bool:
+        return self._raw["cloud"].has_sinks() or self._cloud.has_sinks() or self._voxels.has_sinks()
+
     def _publish_cloud(self, rec: bus.Received | None) -> None:
-        if rec is None or not (self._raw["cloud"].has_sinks() or self._cloud.has_sinks()
-                               or self._voxels.has_sinks()):
+        """Forward the newest cloud (kept until a client watches) and what derives from it."""
+        if rec is None:
             return
         msg = self._forward("cloud", rec)
         if msg is None:

@@ -18,7 +18,8 @@ the kinematic pose:
    by PCA over the 3 × 3 × 3 cells of ``normal_cell`` around each point) by open3d point-to-plane ICP seeded with ``T_pred``, coarse to fine
    over ``max_correspondence`` distances;
 4. **acceptance**: fitness (fraction of frame points with a model point within the final
-   correspondence distance) ≥ ``min_fitness``, inlier RMSE ≤ ``max_inlier_rmse``, the geometry
+   correspondence distance) ≥ ``min_fitness``, RMS point-to-plane residual ≤ ``max_plane_rmse``,
+   the geometry
    constrains all six degrees of freedom (smallest eigenvalue of the normalised point-to-plane
    information matrix ≥ ``min_constraint``: a flat or cylindrical patch lets ICP slide), the
    step from the prediction ≤ (``max_step_translation``, ``max_step_rotation``) and the total
@@ -88,16 +89,17 @@ class RegistrationConfig:
     normal_cell: float = param(0.0006, lo=1e-4, hi=0.005, unit="m",
                                doc="model normals: PCA over the 3 × 3 × 3 cells of this size around a point")
     max_correspondence: tuple[float, ...] = param(
-        (0.0015, 0.0005), lo=1e-5, hi=0.02, unit="m",
+        (0.002, 0.0005), lo=1e-5, hi=0.02, unit="m",
         doc="ICP correspondence distance per stage, coarse to fine (the last one scores fitness)")
     max_iterations: int = param(10, lo=1, hi=200, doc="ICP iterations per stage")
     min_fitness: float = param(0.4, lo=0.0, hi=1.0, doc="accept: fraction of frame points matched at the last stage")
-    max_inlier_rmse: float = param(0.00025, lo=1e-6, hi=0.01, unit="m", doc="accept: RMSE of the matched points")
+    max_plane_rmse: float = param(0.0001, lo=1e-6, hi=0.01, unit="m",
+                                  doc="accept: RMS point-to-plane residual of the matched points")
     min_constraint: float = param(0.003, lo=0.0, hi=1.0,
                                   doc="accept: smallest eigenvalue of the normalised point-to-plane information")
-    max_step_translation: float = param(0.0015, lo=0.0, hi=0.05, unit="m",
+    max_step_translation: float = param(0.003, lo=0.0, hi=0.05, unit="m",
                                         doc="accept: translation of the ICP result from the prediction")
-    max_step_rotation: float = param(0.035, lo=0.0, hi=1.0, unit="rad",
+    max_step_rotation: float = param(0.05, lo=0.0, hi=1.0, unit="rad",
                                      doc="accept: rotation of the ICP result from the prediction")
     max_translation: float = param(0.005, lo=0.0, hi=0.1, unit="m", doc="accept: translation of the total offset")
     max_rotation: float = param(0.09, lo=0.0, hi=1.0, unit="rad", doc="accept: rotation of the total offset")
@@ -129,7 +131,8 @@ class RegistrationReport:
         integrate: False when the frame should not be integrated (an inconsistent frame with
             ``skip_inconsistent``); the returned pose is then the prediction, for the record.
         fitness: matched fraction of the frame's points (last ICP stage; NaN if ICP did not run).
-        inlier_rmse: m, RMSE of the matched points (NaN if ICP did not run).
+        inlier_rmse: m, point-to-point RMSE of the matched points (NaN if ICP did not run).
+        plane_rmse: m, RMS point-to-plane residual of the matched points (NaN if not run).
         constraint: smallest eigenvalue of the normalised information matrix (NaN if not run).
         step_translation, step_rotation: m, rad, ICP result relative to the prediction.
         displacement: m, RMS motion of the frame's points from the prediction to the ICP result.
@@ -143,6 +146,7 @@ class RegistrationReport:
     integrate: bool = True
     fitness: float = math.nan
     inlier_rmse: float = math.nan
+    plane_rmse: float = math.nan
     constraint: float = math.nan
     step_translation: float = math.nan
     step_rotation: float = math.nan
@@ -356,9 +360,10 @@ class PoseCorrector:
                     inlier_rmse=float(result.inlier_rmse))
         if result.fitness < c.min_fitness:
             return self._reject("low_fitness", T_pred, t0, **info)
-        if result.inlier_rmse > c.max_inlier_rmse:
+        info["plane_rmse"], info["constraint"] = self._residual_and_constraint(
+            source, target, T, np.asarray(result.correspondence_set))
+        if info["plane_rmse"] > c.max_plane_rmse:
             return self._reject("high_rmse", T_pred, t0, **info)
-        info["constraint"] = self._constraint(source, target, T, np.asarray(result.correspondence_set))
         if info["constraint"] < c.min_constraint:
             return self._reject("degenerate", T_pred, t0, **info)
         step = invert_pose(T_pred) @ T
@@ -397,20 +402,24 @@ class PoseCorrector:
         return coarse[np.all((local >= lo_s) & (local <= hi_s), axis=1)]
 
     @staticmethod
-    def _constraint(source: o3d.geometry.PointCloud, target: o3d.geometry.PointCloud, T: np.ndarray,
-                    pairs: np.ndarray) -> float:
-        """Smallest eigenvalue of the point-to-plane information matrix, normalised.
+    def _residual_and_constraint(source: o3d.geometry.PointCloud, target: o3d.geometry.PointCloud,
+                                 T: np.ndarray, pairs: np.ndarray) -> tuple[float, float]:
+        """(RMS point-to-plane residual m, smallest eigenvalue of the normalised point-to-plane
+        information matrix) of the matched pairs (k, 2) at pose ``T``.
 
-        Rows ``[((p − c) × n) / L, n]`` for each matched pair (p the frame point in world, n the
+        The residual is the distance along the model normal (ICP's own cost); the point-to-point
+        inlier RMSE open3d reports is dominated by the model's sampling (≈ 0.2 mm at 0.5 mm
+        cells) and says little about the fit. Information rows ``[((p − c) × n) / L, n]`` for each matched pair (p the frame point in world, n the
         model normal, c the matched points' centroid, L their RMS radius about it), averaged:
         translation and rotation blocks are then dimensionless and a direction the geometry
         cannot fix has eigenvalue ≈ 0 (a plane: three of them).
         """
         if len(pairs) < 6:
-            return 0.0
+            return math.inf, 0.0
         p = np.asarray(source.points)[pairs[:, 0]] @ T[:3, :3].T + T[:3, 3]
         n = np.asarray(target.normals)[pairs[:, 1]]
+        r = np.einsum("ij,ij->i", p - np.asarray(target.points)[pairs[:, 1]], n)
         d = p - p.mean(axis=0)
         L = max(float(np.sqrt(np.mean(np.einsum("ij,ij->i", d, d)))), 1e-9)
         J = np.hstack([np.cross(d, n) / L, n])
-        return float(np.linalg.eigvalsh(J.T @ J / len(J))[0])
+        return float(np.sqrt(np.mean(r * r))), float(np.linalg.eigvalsh(J.T @ J / len(J))[0])

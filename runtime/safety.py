@@ -44,7 +44,7 @@ from __future__ import annotations
 
 import enum
 import math
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -109,6 +109,17 @@ class TcpSafetyConfig:
     angular_speed_tolerance: float = param(
         0.1, lo=0.0, hi=0.5, unit="rad/s",
         doc="how far the followed motion may exceed angular_speed_max before it is rejected")
+    setpoint_speed_fraction: float = param(
+        0.8, lo=0.05, hi=1.0,
+        doc="the control loop moves its Cartesian (and approach joint) setpoint at this fraction "
+            "of speed_max / angular_speed_max; the followed joint motion overshoots the "
+            "setpoint's speed a little (about 15 % in a joint-space move), the rest keeps it "
+            "under the caps")
+    setpoint_leash_ticks: float = param(
+        15.0, lo=1.0, hi=100.0,
+        doc="the control loop's setpoint waits while the commanded TCP trails it by more than "
+            "this many ticks of setpoint motion (while the follower lags), so it never runs "
+            "further ahead of the command")
 
 
 @dataclass(frozen=True)
@@ -129,7 +140,8 @@ class WorkspaceSafetyConfig:
         doc="slack for targets clamped onto the boundary (rounding)")
     tcp_tolerance: float = param(
         0.005, lo=0.0, hi=0.05, unit="m",
-        doc="slack for the followed TCP position between a target and the next (tracking error)")
+        doc="slack for the followed TCP position between a target and the next (tracking error); "
+            "a proposal beyond it is still accepted if it moves the TCP no further out")
 
 
 @dataclass(frozen=True)
@@ -528,6 +540,14 @@ class _Stopper:
         return qs, dqs, ddqs
 
 
+def _outside(p_base: np.ndarray, ws: WorkspaceFrame, cfg: WorkspaceSafetyConfig) -> tuple[float, float]:
+    """How far the TCP position p_base (3,) m is outside: (Euclidean distance to the box, distance
+    beyond the d_out ball), m, each 0 inside."""
+    rel_world = np.asarray(ws.R_base_world).T @ (p_base - np.asarray(ws.p_base_centre))
+    box = float(np.linalg.norm(np.maximum(np.abs(rel_world) - np.asarray(cfg.half_extents), 0.0)))
+    return box, max(0.0, float(np.linalg.norm(rel_world)) - cfg.d_out)
+
+
 def _box_violation(p_base: np.ndarray, ws: WorkspaceFrame, cfg: WorkspaceSafetyConfig,
                    tolerance: float) -> tuple[Rule, str] | None:
     """Is the TCP position p_base (3,) m outside the box or the d_out ball (plus tolerance)?"""
@@ -554,6 +574,11 @@ class Supervisor:
         follower_acceleration: (7,) rad/s², the acceleration of the follower that will be
             re-seeded from HOLD commands (``JointFollower.ddq_max``); the HOLD stopper stays
             below it so that every HOLD command is a valid follower state. None: no such cap.
+        tcp_position: forward kinematics q (7,) rad → TCP position (3,) m in base, the same the
+            caller computes ``ProposedCommand.tcp_position`` with. With it, a scanning proposal
+            outside the workspace (+ ``tcp_tolerance``) that moves the TCP no further out than
+            the last command's TCP is accepted, so the arm can always come back (as for the
+            joint margin band); None: every proposal outside is rejected.
 
     Both stoppers' per-joint decelerations are also capped by the braking-curve-safe values of
     :func:`oralscan.drivers.fr3.otg.safe_acceleration` for the supervisor's position margin,
@@ -565,7 +590,8 @@ class Supervisor:
     """
 
     def __init__(self, config: SafetyConfig, dt: float,
-                 follower_acceleration: np.ndarray | None = None) -> None:
+                 follower_acceleration: np.ndarray | None = None,
+                 tcp_position: Callable[[np.ndarray], np.ndarray] | None = None) -> None:
         if not (isinstance(dt, (int, float)) and 1e-4 <= dt <= 0.1):
             raise ValueError(f"dt = {dt!r} s must be between 1e-4 and 0.1")
         self.config = config
@@ -585,6 +611,7 @@ class Supervisor:
                                                                curve_safe)),
                                DDDQ_MAX * b.brake_jerk_fraction)
         self._workspace: WorkspaceFrame | None = None
+        self._tcp_position = tcp_position
         self._last: JointCommand | None = None
         self._t0: int | None = None
         self._seen_alive: set[str] = set()
@@ -822,9 +849,21 @@ class Supervisor:
                 out.append((Rule.TCP_WORKSPACE, "scanning without a workspace set"))
             else:
                 hit = _box_violation(pos, self._workspace, cfg.workspace, cfg.workspace.tcp_tolerance)
-                if hit:
-                    out.append((Rule.TCP_WORKSPACE, hit[1]))
+                if hit and not self._comes_back(pos):
+                    out.append((Rule.TCP_WORKSPACE, hit[1] + " and moves further out"
+                                if self._tcp_position is not None else hit[1]))
         return out
+
+    def _comes_back(self, pos: np.ndarray) -> bool:
+        """Does the TCP at ``pos`` (3,) m lie no further outside the box, and no further beyond
+        d_out, than the last command's TCP (exact comparison: standing still is allowed)?"""
+        if self._tcp_position is None:
+            return False
+        last = _vec(self._tcp_position(self._last.q), 3)
+        if last is None or not np.all(np.isfinite(last)):
+            return False
+        new, old = (_outside(p, self._workspace, self.config.workspace) for p in (pos, last))
+        return new[0] <= old[0] and new[1] <= old[1]
 
     def _joint_violations(self, c: JointCommand) -> list[tuple[Rule, str]]:
         """Joint-space checks of a proposal: the envelope against the last command, the margin

@@ -4,10 +4,12 @@ Threads and who owns what:
 
 * **Event loop (asyncio)** — the 100 Hz control tick, released by a timer thread
   (:class:`~oralscan.runtime.ticker.Ticker`), runs here: newest measured joint state → Cartesian
-  setpoint moved toward the current TCP target at no more than the TCP speed cap → one DLS IK step
-  from the measured state (Pinocchio) → ruckig follower (FR3 limits × dynamics factor) → safety
-  supervisor → ``joint_command``. The scan state machine (idle → approach → scanning → done →
-  retract → idle, or fault) advances only here.
+  setpoint moved toward the current TCP target at ``safety.tcp.setpoint_speed_fraction`` × the
+  TCP caps, leashed to the commanded TCP → one DLS IK step (Pinocchio) from the commanded joints
+  (see :class:`_LeashedSetpoint` for why) → ruckig follower (FR3 limits × dynamics factor) →
+  safety supervisor → ``joint_command``. APPROACH's joint-space move advances a joint setpoint
+  the same way, so it keeps the TCP caps too. The scan state machine (idle → approach →
+  scanning → done → retract → idle, or fault) advances only here.
 * **Perception worker (thread)** — waits for a new depth frame, asks the decision gate, runs
   :meth:`ScanSession.step` (memory, observation, policy), validates the action and target with the
   supervisor's pure checks and hands the accepted target to the control loop through a latest-value
@@ -49,7 +51,7 @@ from oralscan.runtime.pose_history import JointStateHistory, StampError
 from oralscan.runtime.recorder import Recorder
 from oralscan.runtime.runtime_config import RuntimeConfig, pose_matrix_from_config
 from oralscan.runtime.safety import (ProposedCommand, Reaction, ResetRefused, Rule, SafetyEvent,
-                                     Supervisor, TickInputs, WorkspaceFrame)
+                                     Supervisor, TcpSafetyConfig, TickInputs, WorkspaceFrame)
 from oralscan.runtime.session import DecisionGate, ScanSession
 from oralscan.runtime.state_machine import IllegalTransition, ScanState
 from oralscan.runtime.ticker import Ticker, percentile_summary, set_realtime_priority
@@ -107,6 +109,89 @@ class RunSummary:
                     counters=self.counters, recording=self.recording, priority_error=self.priority_error)
 
 
+class _LeashedSetpoint:
+    """The control loop's setpoints: where the commanded motion should be one tick from now.
+
+    * :meth:`cartesian` — a TCP setpoint moved toward a goal pose along the straight line at
+      ``setpoint_speed_fraction`` × the TCP caps, then one DLS IK step (:meth:`Kinematics.ik_step`)
+      toward it **from the commanded joints** ``q_cmd`` (the follower's last setpoint).
+    * :meth:`joint` — a joint setpoint moved straight toward a joint goal so that the TCP moves
+      at no more than the same fraction of the caps (first order: ‖J_v Δq‖, ‖J_ω Δq‖ per tick),
+      for APPROACH's joint-space move, which the supervisor holds to the TCP caps too.
+
+    Both are leashed: while the commanded TCP trails the setpoint by more than
+    ``setpoint_leash_ticks`` ticks of setpoint motion (a HOLD stopped the command, the follower
+    lags), the setpoint waits; so the follower's target is never far ahead of the command, and
+    after a HOLD the path rejoins the line instead of cutting across to a setpoint far ahead.
+
+    Why IK from the commanded and not the measured joints: the supervisor checks — and the
+    driver executes — the *commanded* TCP (FK of the proposal), so that is what the step must
+    steer. A steady delay of the measurement is harmless to first order (the step still aims at
+    the setpoint), but the twin's measurements are not steady: on a loaded host they pause for
+    over 100 ms and then jump, and the arm trails the command by its tracking error. Stepping
+    from them makes the joint target jump with every pause; the follower chases it (the speed
+    overshoot and TCP-speed holds seen in twin scans) and the commanded TCP leaves the line (it
+    strayed out of the workspace box). From ``q_cmd`` the commanded TCP path is the leashed line
+    itself and each IK step is bounded by the leash (and ``ik_max_step``). The measured state
+    still does what it must: it seeds the command stream (the supervisor's first command and
+    every re-seed), it decides when a waypoint is reached, and its staleness holds and faults.
+
+    Args:
+        kin: FK / Jacobian / IK. tcp: the supervisor's TCP caps (with the fraction and leash).
+        dt: s, the control period. damping, max_step: the DLS step's λ and bound (rad).
+    """
+
+    def __init__(self, kin: Kinematics, tcp: TcpSafetyConfig, dt: float, damping: float,
+                 max_step: float) -> None:
+        self.kin = kin
+        self._step = tcp.setpoint_speed_fraction * tcp.speed_max * dt            # m per tick
+        self._rstep = tcp.setpoint_speed_fraction * tcp.angular_speed_max * dt   # rad per tick
+        self._leash = tcp.setpoint_leash_ticks
+        self._damping, self._max_step = damping, max_step
+        self._T_sp: np.ndarray | None = None     # (4, 4) Cartesian setpoint in base
+        self._q_sp: np.ndarray | None = None     # (7,) rad joint setpoint
+
+    def reset(self) -> None:
+        """Forget the setpoints: the next call starts them at the commanded state."""
+        self._T_sp = self._q_sp = None
+
+    def _trails(self, dp: float, dr: float) -> bool:
+        """Does the command trail the setpoint by more than the leash (dp m, dr rad)?"""
+        return dp > self._leash * self._step or dr > self._leash * self._rstep
+
+    def cartesian(self, q_cmd: np.ndarray, T_goal: np.ndarray) -> np.ndarray:
+        """The follower's joint target (7,) rad toward ``T_goal`` (4, 4) in base, from the
+        commanded joints ``q_cmd`` (7,) rad."""
+        T_cmd = self.kin.fk(q_cmd, "tcp")
+        if self._T_sp is None:
+            self._T_sp = T_cmd
+        sp = self._T_sp
+        if not self._trails(float(np.linalg.norm(T_cmd[:3, 3] - sp[:3, 3])),
+                            float(np.linalg.norm(so3_log(T_cmd[:3, :3].T @ sp[:3, :3])))):
+            T = sp.copy()
+            dp = T_goal[:3, 3] - sp[:3, 3]
+            n = float(np.linalg.norm(dp))
+            T[:3, 3] += dp if n <= self._step else dp * (self._step / n)
+            w = so3_log(sp[:3, :3].T @ T_goal[:3, :3])
+            th = float(np.linalg.norm(w))
+            T[:3, :3] = sp[:3, :3] @ so3_exp(w if th <= self._rstep else w * (self._rstep / th))
+            self._T_sp = T
+        return self.kin.ik_step(q_cmd, self._T_sp, damping=self._damping, max_step=self._max_step)
+
+    def joint(self, q_cmd: np.ndarray, q_goal: np.ndarray) -> np.ndarray:
+        """The follower's joint target (7,) rad toward the joint goal ``q_goal`` (7,) rad."""
+        if self._q_sp is None:
+            self._q_sp = np.array(q_cmd, dtype=np.float64)
+        J = self.kin.jacobian(self._q_sp, "tcp")
+        lag = J @ (self._q_sp - q_cmd)
+        if not self._trails(float(np.linalg.norm(lag[:3])), float(np.linalg.norm(lag[3:]))):
+            delta = np.asarray(q_goal, dtype=np.float64) - self._q_sp
+            v, w = float(np.linalg.norm(J[:3] @ delta)), float(np.linalg.norm(J[3:] @ delta))
+            s = min(1.0, self._step / max(v, 1e-12), self._rstep / max(w, 1e-12))
+            self._q_sp = self._q_sp + s * delta
+        return self._q_sp.copy()
+
+
 @dataclass
 class _Waypoint:
     """An approach/retract goal: a joint target ("joint") or a TCP pose in base ("cart")."""
@@ -141,7 +226,10 @@ class RuntimeService:
         self.dt = 1.0 / cfg.control.rate_hz
         self.trajectory = TrajectoryGenerator(cfg.trajectory)
         self.supervisor = Supervisor(cfg.safety, self.dt,
-                                     follower_acceleration=self.trajectory.follower.ddq_max)
+                                     follower_acceleration=self.trajectory.follower.ddq_max,
+                                     tcp_position=lambda q: kinematics.fk(q, "tcp")[:3, 3])
+        self.setpoint = _LeashedSetpoint(kinematics, cfg.safety.tcp, self.dt,
+                                         cfg.control.ik_damping, cfg.control.ik_max_step)
         self.session = ScanSession(policy, kinematics, cfg.session, self.T_world_base)
         self.gate = DecisionGate(cfg.gate)
         self.history = JointStateHistory(cfg.history)
@@ -171,7 +259,6 @@ class RuntimeService:
         self._joint_recv_ns: int | None = None
         self._estop = False
         self._contact = False
-        self._T_sp: np.ndarray | None = None          # Cartesian setpoint, base
         self._T_goal: np.ndarray | None = None        # where the setpoint is heading, base
         self._waypoints: deque[_Waypoint] = deque()
         self._waypoint_since: int = 0
@@ -396,7 +483,7 @@ class RuntimeService:
         T_up = self.kin.fk(q, "tcp")
         T_up[:3, 3] += self.T_base_world[:3, :3] @ np.array([0.0, 0.0, self.cfg.control.retract_height])
         self._waypoints = deque([_Waypoint("cart", T_base_tcp=T_up)])
-        self._T_sp = None
+        self.setpoint.reset()
         self._waypoint_since = time.time_ns()
 
     # ------------------------------------------------------------------ control tick (loop thread)
@@ -426,23 +513,6 @@ class RuntimeService:
             except ProtocolError:
                 self._rejected += 1
 
-    def _setpoint_toward(self, T_goal: np.ndarray) -> np.ndarray:
-        """Move the Cartesian setpoint toward ``T_goal`` (base) by at most the TCP caps × dt."""
-        if self._T_sp is None:
-            self._T_sp = self.kin.fk(self._q_meas, "tcp")
-        tcp = self.cfg.safety.tcp
-        dp = T_goal[:3, 3] - self._T_sp[:3, 3]
-        n = float(np.linalg.norm(dp))
-        step = 0.9 * tcp.speed_max * self.dt
-        T = self._T_sp.copy()
-        T[:3, 3] += dp if n <= step else dp * (step / n)
-        w = so3_log(self._T_sp[:3, :3].T @ T_goal[:3, :3])
-        th = float(np.linalg.norm(w))
-        rstep = 0.9 * tcp.angular_speed_max * self.dt
-        T[:3, :3] = self._T_sp[:3, :3] @ so3_exp(w if th <= rstep else w * (rstep / th))
-        self._T_sp = T
-        return T
-
     def _reached(self, wp: _Waypoint) -> bool:
         at_rest = self.trajectory.follower.at_rest(1e-4)
         if wp.kind == "joint":
@@ -462,7 +532,7 @@ class RuntimeService:
             if self._reached(wp):
                 self._waypoints.popleft()
                 self._waypoint_since = now_ns
-                self._T_sp = None
+                self.setpoint.reset()
                 if not self._waypoints:
                     if state is ScanState.APPROACH:
                         self.supervisor.scan.approached()
@@ -479,10 +549,10 @@ class RuntimeService:
                     "waypoint_timeout", f"{state.value} waypoint not reached in "
                     f"{self.cfg.control.waypoint_timeout_s} s", now_ns))
                 return None
+            q_cmd = self.trajectory.follower.state.q
             if wp.kind == "joint":
-                return wp.q
-            return self.kin.ik_step(self._q_meas, self._setpoint_toward(wp.T_base_tcp),
-                                    damping=self.cfg.control.ik_damping, max_step=self.cfg.control.ik_max_step)
+                return self.setpoint.joint(q_cmd, wp.q)
+            return self.setpoint.cartesian(q_cmd, wp.T_base_tcp)
         if state is ScanState.SCANNING:
             got = self._target_slot.get()
             if got[1] is not None:
@@ -492,8 +562,7 @@ class RuntimeService:
                     self._latency_s.append((now_ns - self._pending_latency.pop(seq)) * 1e-9)
             if self._T_goal is None:
                 return None
-            return self.kin.ik_step(self._q_meas, self._setpoint_toward(self._T_goal),
-                                    damping=self.cfg.control.ik_damping, max_step=self.cfg.control.ik_max_step)
+            return self.setpoint.cartesian(self.trajectory.follower.state.q, self._T_goal)
         return None
 
     def _tick(self, deadline_ns: int) -> None:
@@ -528,9 +597,8 @@ class RuntimeService:
             if decision.resync_follower or not self._seeded:
                 follower.reset(cmd.q, cmd.dq, cmd.ddq)
                 self._seeded = True
-                # a held or re-seeded arm did not follow the Cartesian setpoint: restart it from
-                # the measured TCP, or it runs ahead and every later proposal is too fast
-                self._T_sp = None
+                # a held or re-seeded command did not follow the setpoints: restart them there
+                self.setpoint.reset()
             self._publish("command", protocol.joint_state(now, cmd.q, cmd.dq), now)
             self._commands_sent += 1
         for ev in decision.events:

@@ -79,7 +79,8 @@ def voxel_indices(points: np.ndarray, ws: WorkspaceConfig) -> tuple[np.ndarray, 
 def occupied_voxels(points: np.ndarray, ws: WorkspaceConfig) -> np.ndarray:
     """(M, 3) int64, the distinct voxels holding at least one of ``points`` (N, 3) m, sorted."""
     ijk, inside = voxel_indices(points, ws)
-    return np.unique(ijk[inside], axis=0) if inside.any() else np.zeros((0, 3), dtype=np.int64)
+    flat = np.unique(np.ravel_multi_index(tuple(ijk[inside].T), ws.grid_shape))
+    return np.stack(np.unravel_index(flat, ws.grid_shape), axis=1).astype(np.int64)
 
 
 def rim_voxels(occupied: np.ndarray, shape: tuple[int, int, int], dense_neighbours: int = 6) -> np.ndarray:

@@ -64,9 +64,11 @@ class Rig:
     """The control loop around one supervisor: perfect tracking (measured = last command)."""
 
     def __init__(self, cfg: SafetyConfig | None = None, goal_offset=(0.03, 0.02, -0.01),
-                 dynamics: float = 0.5, tcp_speed: float = 0.04, alive: dict | None = None) -> None:
+                 dynamics: float = 0.5, tcp_speed: float = 0.04, alive: dict | None = None,
+                 tcp_position=None) -> None:
         self.follower = JointFollower(DT, fr3.ScaledLimits(dynamics, 0.05))
-        self.sup = Supervisor(cfg or SafetyConfig(), DT, follower_acceleration=self.follower.ddq_max)
+        self.sup = Supervisor(cfg or SafetyConfig(), DT, follower_acceleration=self.follower.ddq_max,
+                              tcp_position=tcp_position)
         self.now = 0
         self.js_stamp: int | None = 0
         self.depth_stamp: int | None = 0
@@ -142,11 +144,12 @@ class Rig:
     def check(self) -> None:
         assert_within_limits(self.commands, self.restarts)
 
-    def scanning(self) -> "Rig":
-        """Put the scan into SCANNING with a workspace around the current TCP."""
+    def scanning(self, centre_offset=(0.0, 0.0, 0.0)) -> "Rig":
+        """Put the scan into SCANNING with a workspace around the current TCP (its centre
+        ``centre_offset`` m away from it)."""
         self.sup.scan.start()
         self.sup.scan.approached()
-        self.sup.set_workspace(WorkspaceFrame(KIN.fk(Q0)[:3, 3]))
+        self.sup.set_workspace(WorkspaceFrame(KIN.fk(Q0)[:3, 3] + np.asarray(centre_offset)))
         return self
 
 
@@ -348,6 +351,72 @@ def test_followed_tcp_outside_the_workspace_is_held():
     z = [KIN.fk(c.q)[2, 3] - KIN.fk(Q0)[2, 3] for c in rig.commands]
     assert max(z) <= 0.030 + 0.005 + 1e-3
     rig.check()
+
+
+def tcp_position(q: np.ndarray) -> np.ndarray:
+    """The supervisor's FK: TCP position (3,) m in base at q (7,) rad (as the rig proposes)."""
+    return KIN.fk(q)[:3, 3]
+
+
+def outside(rig: Rig, cfg: SafetyConfig, centre: np.ndarray) -> list[tuple[float, float]]:
+    """(distance to the box, distance beyond d_out) in m of every command's TCP."""
+    half = np.asarray(cfg.workspace.half_extents)
+    out = []
+    for c in rig.commands:
+        rel = tcp_position(c.q) - centre
+        out.append((float(np.linalg.norm(np.maximum(np.abs(rel) - half, 0.0))),
+                    max(0.0, float(np.linalg.norm(rel)) - cfg.workspace.d_out)))
+    return out
+
+
+# The TCP starts 8 mm above the box (3 mm beyond tcp_tolerance), or 3 mm beyond d_out + tolerance
+# while inside the box; "back" heads for the centre, "out" further away.
+WORKSPACE_CASES = {
+    "box": (SafetyConfig(), (0.0, 0.0, -0.038), {"back": (0.0, 0.0, -0.03), "out": (0.0, 0.0, 0.03)}),
+    "d_out": (dataclasses.replace(SafetyConfig(), workspace=dataclasses.replace(
+        SafetyConfig().workspace, d_out=0.02)), (0.0, 0.0, -0.028),
+        {"back": (0.0, 0.0, -0.02), "out": (0.02, 0.0, 0.0)}),
+}
+
+
+@pytest.mark.parametrize("case", sorted(WORKSPACE_CASES))
+def test_followed_tcp_outside_the_workspace_may_come_back(case):
+    cfg, offset, goals = WORKSPACE_CASES[case]
+    strict = Rig(cfg, goal_offset=goals["back"]).scanning(offset)  # without FK: the old deadlock
+    strict.run(60)
+    assert Rule.TCP_WORKSPACE in strict.rules() and strict.sup.scan.state is ScanState.FAULT
+    assert strict.sup.status().latched.rule is Rule.COMMAND_REJECTED_REPEATEDLY
+
+    rig = Rig(cfg, goal_offset=goals["back"], tcp_position=tcp_position).scanning(offset)
+    ds = rig.run(150)
+    assert all(d.reaction is Reaction.PASS for d in ds), rig.rules()
+    assert Rule.TCP_WORKSPACE not in rig.rules()
+    dist = outside(rig, cfg, KIN.fk(Q0)[:3, 3] + np.asarray(offset))
+    assert dist[0][0] + dist[0][1] > 0.0075
+    for a, b in zip(dist, dist[1:]):
+        assert b[0] <= a[0] and b[1] <= a[1], (a, b)
+    assert dist[-1] == (0.0, 0.0)   # back inside
+    rig.check()
+
+
+@pytest.mark.parametrize("case", sorted(WORKSPACE_CASES))
+def test_followed_tcp_outside_the_workspace_moving_further_out_is_held(case):
+    cfg, offset, goals = WORKSPACE_CASES[case]
+    rig = Rig(cfg, goal_offset=goals["out"], tcp_position=tcp_position).scanning(offset)
+    ds = rig.run(60)
+    assert ds[0].reaction is Reaction.HOLD and Rule.TCP_WORKSPACE in ds[0].reasons
+    assert any(e.rule is Rule.TCP_WORKSPACE and "further out" in e.detail for e in rig.events)
+    dist = outside(rig, cfg, KIN.fk(Q0)[:3, 3] + np.asarray(offset))
+    assert all(d[0] <= dist[0][0] + 1e-12 and d[1] <= dist[0][1] + 1e-12 for d in dist)
+    assert rig.sup.status().latched.rule is Rule.COMMAND_REJECTED_REPEATEDLY   # as before
+    rig.check()
+
+
+def test_tcp_standing_still_outside_the_workspace_passes():
+    cfg, offset, _ = WORKSPACE_CASES["box"]
+    rig = Rig(cfg, goal_offset=(0.0, 0.0, 0.0), tcp_position=tcp_position).scanning(offset)
+    ds = rig.run(60)
+    assert all(d.reaction is Reaction.PASS for d in ds) and Rule.TCP_WORKSPACE not in rig.rules()
 
 
 def test_scanner_jaw_contact_faults_and_latches():

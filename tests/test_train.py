@@ -99,6 +99,17 @@ def test_behaviour_cloning_fits_the_dense_sweep():
     assert not np.allclose(dagger["proprio"][1:], demos["proprio"][1:])
 
 
+def test_warm_start_in_train_writes_the_cloned_policy(tmp_path):
+    bc = BCConfig(episodes=1, epochs=1, batch_size=4, dagger_rounds=1, dagger_episodes=1, dagger_epochs=1)
+    res = train(tiny(bc=bc, max_iterations=1), tmp_path, export=False, tensorboard=False, progress=False)
+    actor, ckpt = load_checkpoint(tmp_path / "checkpoints" / "policy_bc.pt")
+    assert ckpt["version"].startswith("bc-dense-sweep") and float(actor.log_std.exp()) == pytest.approx(0.3)
+    assert res.iterations == 1
+    import json
+    summary = json.loads((tmp_path / "train_summary.json").read_text())
+    assert [r["kind"] for r in summary["bc"]["rounds"]] == ["bc", "dagger1"] and 4 < summary["bc"]["demo_steps"] <= 8
+
+
 def test_ablation_switches():
     args = _parser().parse_args(["--out", "x", "--binary", "--reward-off", "equity", "--reward-off", "safety",
                                  "--no-curriculum", "--no-bc", "--envs", "3", "--iterations", "7"])

@@ -374,11 +374,20 @@ class Monitor:
         with self._lock:
             return [e for e in self.events if e.reaction >= 2]
 
-    def arm_at_rest(self, since_ns: int, dq_tol: float = 1e-3) -> bool:
-        """Whether the newest measured state after ``since_ns`` has every |dq| below ``dq_tol``."""
+    def settled_at(self, since_ns: int, window_s: float = 0.5, tol: float = 2e-3) -> int | None:
+        """The first measured-state stamp after ``since_ns`` from which the arm stays within
+        ``tol`` rad (every joint) for ``window_s``: the arm stands still (the PD-held twin arm's
+        velocity jitters, its position does not drift). None if not (yet) seen."""
         with self._lock:
-            newer = [s for s in self.arm if s[0] >= since_ns]
-        return bool(newer) and float(np.max(np.abs(newer[-1][2]))) < dq_tol
+            arm = [(t, q) for t, q, _ in self.arm if t >= since_ns]
+        w = int(window_s * 1e9)
+        for i, (t0, q0) in enumerate(arm):
+            if arm[-1][0] - t0 < w:
+                return None            # not enough states after t0 yet
+            inside = (float(np.max(np.abs(q - q0))) <= tol for t, q in arm[i:] if t - t0 <= w)
+            if all(inside):
+                return t0
+        return None
 
     def arm_violations(self) -> list[str]:
         """Measured arm states outside the FR3 position / position-dependent velocity limits."""

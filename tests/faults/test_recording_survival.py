@@ -30,7 +30,6 @@ from report import ROWS, Row
 
 pytestmark = pytest.mark.timeout(300)
 FLUSH_S = 0.5            # [recording.mcap].flush_interval_s
-REST_DQ = 0.01         # rad/s: "at rest" for the PD-held twin arm (measured residual motion)
 
 
 def _node(name: str) -> str:
@@ -43,14 +42,12 @@ def _mcap(run) -> Path:
 
 def _stop_row(run, fault: str, expected: str, t_sig: int, test: str) -> tuple[Row, float | None]:
     """The row of a signal: how long until the arm was at rest (ms), from the measured states."""
-    rest = wait_until(lambda: run.monitor.arm_at_rest(t_sig + int(0.2e9), dq_tol=REST_DQ), 10.0)
-    at_rest_ms = None
-    if rest:
-        moving = [s for s in run.monitor.arm if s[0] >= t_sig and max(abs(s[2])) >= REST_DQ]
-        at_rest_ms = ((moving[-1][0] if moving else t_sig) - t_sig) * 1e-6
+    wait_until(lambda: run.monitor.settled_at(t_sig) is not None, 10.0, poll_s=0.2)
+    settled = run.monitor.settled_at(t_sig)
+    at_rest_ms = None if settled is None else (settled - t_sig) * 1e-6
     row = Row(fault, expected, deadline_ms=None, latency_ms=at_rest_ms,
               violations=len(run.checker.violations), test=test)
-    row.notes.append("latency column = signal → last measured |dq| ≥ 0.01 rad/s (0: the arm stood still "
+    row.notes.append("latency column = signal → the arm holds within 2 mrad for 0.5 s (0: it stood still "
                      "between targets at the signal)")
     return row, at_rest_ms
 
@@ -108,7 +105,7 @@ def test_sigterm_mid_scan_finalizes_the_recording(bench):
     ROWS.append(row)
     assert summary is not None and summary.statistics is not None and summary.statistics.message_count == len(msgs)
     assert shutdown, "the shutdown brake is not in the recording"
-    assert at_rest_ms is not None
+    assert at_rest_ms is not None, "the arm did not come to rest"
     assert not run.checker.violations, run.checker.violations[:5]
     assert code in (0, 1), run.rt.log_text()[-800:]
     if code != 0:
