@@ -430,6 +430,8 @@ class LiveView:
             if msg is not None:
                 self._derive(name, msg, rec.recv_ns)
         events = self._events.drain()
+        if not (self._raw["safety_event"].has_sinks() or self._status.has_sinks()):
+            events = []
         for rec in events:
             msg = self._forward("safety_event", rec)
             if msg is not None:

@@ -53,6 +53,8 @@ from oralscan.drivers.protocol import Keys, ProtocolError
 from oralscan.drivers.scanner.driver import ScannerDriver
 from oralscan.drivers.scanner.source import DepthSource, Intrinsics
 from oralscan.runtime.kinematics import Kinematics
+from oralscan.runtime.live_view import (TOOTH_COVERAGE, ToothCoverage, encode_tooth_coverage,
+                                        tooth_coverage_key)
 from oralscan.sim_twin.coverage import CoverageConfig, CoverageTracker
 from oralscan.sim_twin.jaws import JawModel, ReferenceSurfaces, generate_jaw, load_teeth3ds
 from oralscan.sim_twin.jaws.splits import HELD_OUT_SEEDS, TRAIN_SEEDS
@@ -225,9 +227,17 @@ class Evaluator:
         self._steps: bus.RingBuffer[bus.Received] = bus.RingBuffer(1024)
         self._cloud: bus.LatestSlot[bus.Received] = bus.LatestSlot()
         self._status: bus.LatestSlot[bus.Received] = bus.LatestSlot()
+        self._coverage_pub = None
+        teeth = ~self.reference.is_gum
+        centroids_jaw = np.array([self.reference.points[teeth & (self.reference.tooth == t)].mean(axis=0)
+                                  for t in self.reference.tooth_ids])
+        self._centroids_world = centroids_jaw @ T_world_jaw[:3, :3].T + T_world_jaw[:3, 3]
 
     def subscribe(self, session) -> list:
+        """Subscribe to the runtime's decisions and declare the per-tooth coverage publisher."""
         k = self.keys
+        self._coverage_pub = session.declare_publisher(tooth_coverage_key(k.namespace),
+                                                       encoding=bus.encoding_for(TOOTH_COVERAGE))
         return [bus.subscribe(session, k.policy_step, protocol.POLICY_STEP, self._steps.put),
                 bus.subscribe(session, k.cloud, protocol.POINT_CLOUD2, self._cloud.put),
                 bus.subscribe(session, k.status, protocol.RUNTIME_STATUS, self._status.put)]
@@ -244,6 +254,7 @@ class Evaluator:
                 if frame is not None:
                     self.tracker.update(frame[0], frame[1])
                 self.c_bar.append(self.tracker.c_bar)
+                self._publish_coverage(protocol.stamp_ns(msg), int(msg.step_index))
             _, status = self._status.get()
             if status is None:
                 continue
@@ -259,6 +270,21 @@ class Evaluator:
                     int(st.termination), "fault" if st.state == _STATE_FAULT else "stopped")
                 time.sleep(0.3)  # the final cloud is published just before the state changes
                 self._finish(termination)
+
+    def _publish_coverage(self, stamp_ns: int, step: int) -> None:
+        """Per-tooth coverage for the operator view (``<ns>/twin/coverage``, ToothCoverage)."""
+        if self._coverage_pub is None:
+            return
+        t = self.tracker
+        tc = ToothCoverage(stamp_ns=stamp_ns, step_index=step,
+                           tooth_ids=np.asarray(self.reference.tooth_ids),
+                           coverage=np.asarray(t.tooth_coverage), centroids=self._centroids_world,
+                           c_teeth=float(t.c_teeth), c_adj_gum=float(t.c_adj_gum),
+                           avg_coverage=float(t.c_bar), tau_cov=float(self.cov_cfg.tau_cov))
+        try:
+            self._coverage_pub.put(encode_tooth_coverage(tc))
+        except ProtocolError:
+            pass  # a tooth without samples gives NaN coverage: nothing valid to show this step
 
     def _finish(self, termination: str) -> None:
         _, rec = self._cloud.get()

@@ -24,13 +24,19 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 from oralscan.drivers import bus, protocol
 from oralscan.drivers.fr3.limits import DDDQ_MAX, DDQ_MAX, Q_MAX, Q_MIN, velocity_limits
 from oralscan.drivers.protocol import Keys
 from oralscan.runtime.cli import free_port
+from oralscan.runtime.kinematics import Kinematics
 from oralscan.runtime.recorder import read_messages
-from oralscan.runtime.runtime_config import CONFIG_DIR
+from oralscan.runtime.runtime_config import CONFIG_DIR, load_runtime_config
+from oralscan.runtime.safety import ProposedCommand, Reaction, Supervisor, TickInputs, WorkspaceFrame
+from oralscan.runtime.service import _LeashedSetpoint
+from oralscan.runtime.state_machine import ScanState
+from oralscan.runtime.trajectory import TrajectoryGenerator
 
 HORIZON = 10
 DT = 0.01
@@ -187,3 +193,139 @@ def test_timing_report_present():
           f"{c['lateness']['p99_ms']:.3f} ms, jitter p50/p99 {c['jitter']['p50_ms']:.3f}/"
           f"{c['jitter']['p99_ms']:.3f} ms, perception p95 {s['perception']['step']['p95_ms']:.2f} ms, "
           f"frame-to-command p50 {s['latency']['frame_to_command']['p50_ms']:.1f} ms")
+
+
+def _states_at(mcap: Path) -> tuple[np.ndarray, np.ndarray]:
+    """(log times (K,) ns, scan state codes (K,)) of the recorded runtime status messages."""
+    st = [(m.log_time_ns, int(m.msg.state)) for m in read_messages(mcap, ["/oralscan/runtime/status"])]
+    return np.array([s[0] for s in st]), np.array([s[1] for s in st])
+
+
+def test_scan_keeps_the_tcp_caps_and_never_deadlocks_on_the_workspace():
+    """Approach (its joint-space move included) and retract move at the setpoint fraction of the
+    TCP caps: no TCP-speed hold there, and the recorded command's TCP speed stays under the cap.
+    Nothing ends in ``command_rejected_repeatedly``."""
+    scan = twin_scan()
+    cfg = load_runtime_config(scan.run_dir.parent / "twin.toml")
+    t_state, state = _states_at(scan.mcap)
+    events = [(m.log_time_ns, m.msg.rule_name, m.msg.reaction)
+              for m in read_messages(scan.mcap, ["/oralscan/runtime/safety_event"])]
+    assert not [e for e in events if e[1] == "command_rejected_repeatedly"], events
+    moving = {1, 5}   # approach, retract
+
+    def state_at(t: int) -> int:
+        i = int(np.searchsorted(t_state, t)) - 1
+        return int(state[i]) if i >= 0 else 0
+    caps = [e for e in events if e[1] in ("tcp_speed", "tcp_angular_speed") and e[2] > 0
+            and state_at(e[0]) in moving]
+    assert not caps, caps
+    kin = Kinematics()
+    speeds = [float(np.linalg.norm((kin.jacobian(q, "tcp") @ dq)[:3]))
+              for t, (_, q, dq) in ((m.log_time_ns, protocol.joint_state_arrays(m.msg))
+                                    for m in read_messages(scan.mcap, ["/oralscan/arm/joint_command"]))
+              if state_at(t) in moving]
+    assert len(speeds) > 100
+    assert max(speeds) <= cfg.safety.tcp.speed_max, max(speeds)
+
+
+# ----------------------------------------------------------------------------- lockstep
+
+TWIN_CFG = load_runtime_config(CONFIG_DIR / "twin.toml")
+READY_Q = np.array([0.0, -0.785398, 0.0, -2.356194, 0.0, 1.570796, 0.785398])   # the twin's start
+
+
+class Lockstep:
+    """The service's motion path in lockstep — leashed setpoint, follower, supervisor in
+    ``state`` — with perfect tracking (measured = last command sent)."""
+
+    def __init__(self, state: ScanState, workspace: WorkspaceFrame | None = None) -> None:
+        self.kin = Kinematics()
+        self.traj = TrajectoryGenerator(TWIN_CFG.trajectory)
+        self.sup = Supervisor(TWIN_CFG.safety, DT, follower_acceleration=self.traj.follower.ddq_max,
+                              tcp_position=lambda q: self.kin.fk(q, "tcp")[:3, 3])
+        self.sup.scan.start()
+        if state is ScanState.SCANNING:
+            self.sup.scan.approached()
+            self.sup.set_workspace(workspace)
+        self.setpoint = _LeashedSetpoint(self.kin, TWIN_CFG.safety.tcp, DT, TWIN_CFG.control.ik_damping,
+                                         TWIN_CFG.control.ik_max_step)
+        self.now, self.q_meas = 0, READY_Q.copy()
+        self.decisions: list = []
+        self.speeds: list[tuple[float, float]] = []   # proposals' TCP (m/s, rad/s)
+        self.tick(None)
+
+    def tick(self, target) -> None:
+        """One control tick toward ``target(q_cmd) -> q_target`` (None: seed)."""
+        self.now += 10_000_000
+        proposed = None
+        if target is not None:
+            s = self.traj.step(target(self.traj.state.q))
+            tw = self.kin.jacobian(s.q, "tcp") @ s.dq
+            self.speeds.append((float(np.linalg.norm(tw[:3])), float(np.linalg.norm(tw[3:]))))
+            proposed = ProposedCommand(s.q, s.dq, s.ddq, self.kin.fk(s.q, "tcp")[:3, 3], tw)
+        d = self.sup.on_tick(TickInputs(self.now, self.now, self.q_meas, np.zeros(7), self.now,
+                                        ALIVE, proposed=proposed))
+        if d.resync_follower:
+            self.traj.follower.reset(d.command.q, d.command.dq, d.command.ddq)
+            self.setpoint.reset()
+        self.q_meas = d.command.q.copy()
+        self.decisions.append(d)
+
+    def held(self) -> list:
+        return [d.reasons for d in self.decisions[1:] if d.reaction is not Reaction.PASS]
+
+
+ALIVE = {"fr3_driver": True, "scanner_driver": True}
+
+
+def test_approach_joint_move_keeps_the_tcp_caps_in_lockstep():
+    """The twin's approach move (ready pose → above the start pose) in joint space: every
+    proposal passes the supervisor (TCP caps included) and it arrives."""
+    rig = Lockstep(ScanState.APPROACH)
+    T = np.eye(4)
+    T[:3, :3] = np.diag([1.0, -1.0, -1.0])
+    T[:3, 3] = (np.asarray(TWIN_CFG.workspace.centre) + np.asarray(TWIN_CFG.control.start_offset)
+                + [0.0, 0.0, TWIN_CFG.control.approach_height])
+    res = rig.kin.solve_ik(np.asarray(TWIN_CFG.control.seed_q), T, max_iters=500)
+    assert res.ok
+    for _ in range(1000):
+        rig.tick(lambda q: rig.setpoint.joint(q, res.q))
+    assert not rig.held(), rig.held()[:3]
+    v = np.array(rig.speeds)
+    tcp = TWIN_CFG.safety.tcp
+    assert v[:, 0].max() <= tcp.speed_max and v[:, 1].max() <= tcp.angular_speed_max
+    assert v[:, 0].max() > 0.5 * tcp.setpoint_speed_fraction * tcp.speed_max   # not crawling
+    assert np.abs(rig.traj.state.q - res.q).max() < 2e-3 and rig.traj.follower.at_rest(1e-4)
+
+
+def test_scan_moves_to_box_corners_without_holds_in_lockstep():
+    """Targets on corners of the workspace box, one after another (what the untrained policy
+    does): no TCP-speed hold, no workspace rejection, and each corner is reached."""
+    T0 = Kinematics().fk(READY_Q, "tcp")
+    centre = T0[:3, 3] - np.array([0.0, 0.0, 0.02])
+    rig = Lockstep(ScanState.SCANNING, WorkspaceFrame(centre))
+    half = np.asarray(TWIN_CFG.safety.workspace.half_extents)
+    for corner in ([1, 1, 1], [-1, 1, 1], [-1, -1, -1]):
+        T = T0.copy()
+        T[:3, 3] = centre + half * np.asarray(corner)
+        for _ in range(350):
+            rig.tick(lambda q: rig.setpoint.cartesian(q, T))
+        assert np.linalg.norm(rig.kin.fk(rig.traj.state.q, "tcp")[:3, 3] - T[:3, 3]) < 1e-3
+    assert not rig.held(), rig.held()[:3]
+    assert np.array(rig.speeds)[:, 0].max() <= TWIN_CFG.safety.tcp.speed_max
+
+
+def test_setpoint_waits_for_a_command_that_does_not_follow():
+    """Leash: while the command stands still the setpoint stops within the leash of it, so the
+    IK target stays near the command instead of running off along the line."""
+    kin = Kinematics()
+    tcp = TWIN_CFG.safety.tcp
+    sp = _LeashedSetpoint(kin, tcp, DT, TWIN_CFG.control.ik_damping, TWIN_CFG.control.ik_max_step)
+    T_goal = kin.fk(READY_Q, "tcp")
+    T_goal[:3, 3] += [0.1, 0.0, 0.0]
+    leash = tcp.setpoint_leash_ticks * tcp.setpoint_speed_fraction * tcp.speed_max * DT
+    p_cmd = kin.fk(READY_Q, "tcp")[:3, 3]
+    ahead = [float(np.linalg.norm(kin.fk(sp.cartesian(READY_Q, T_goal), "tcp")[:3, 3] - p_cmd))
+             for _ in range(200)]
+    assert max(ahead) <= leash + tcp.setpoint_speed_fraction * tcp.speed_max * DT + 1e-4
+    assert ahead[-1] == pytest.approx(ahead[-2])   # waiting, not creeping

@@ -304,6 +304,7 @@ class Monitor:
         self.states: list[tuple[int, str, str]] = []     # (recv ns, state, fault text)
         self.arm: list[tuple[int, np.ndarray, np.ndarray]] = []  # (stamp, q, dq)
         self.driver_commands = 0
+        self.driver_command_recv: list[int] = []
         self.steps: list[tuple[int, int, bool]] = []   # (recv ns, step index, action rejected)
         self._subs = [
             bus.subscribe(session, rk.policy_step, protocol.POLICY_STEP, self._on_step),
@@ -355,9 +356,12 @@ class Monitor:
             if len(self.arm) > 20000:
                 del self.arm[:10000]
 
-    def _on_driver_command(self, _r: bus.Received) -> None:
+    def _on_driver_command(self, r: bus.Received) -> None:
         with self._lock:
             self.driver_commands += 1
+            self.driver_command_recv.append(r.recv_ns)
+            if len(self.driver_command_recv) > 20000:
+                del self.driver_command_recv[:10000]
 
     # -- queries -------------------------------------------------------------------------
     @property

@@ -80,7 +80,9 @@ def test_sigkill_mid_scan_leaves_a_readable_recording(bench):
     k = Keys(TWIN_NS)
     assert {Keys.topic(k.joint_states), Keys.topic(k.depth), Keys.topic(k.joint_command)} <= topics, topics
     assert lost_ms <= 1000.0, f"the recording ends {lost_ms:.0f} ms before the kill"
-    assert at_rest_ms is not None, "the arm did not come to rest after the runtime died"
+    after = sum(1 for t in run.monitor.driver_command_recv if t > t_kill + int(0.1e9))
+    assert at_rest_ms is not None, (f"the arm did not come to rest after the runtime died ({len(run.monitor.arm)} "
+                                    f"states seen, {after} joint_command samples reached the driver after the kill)")
     assert not run.checker.violations, run.checker.violations[:5]
 
 
