@@ -261,11 +261,12 @@ class CommandChecker:
             self._bad(stamp, f"command stamp not after the previous one ({t0})")
             return
         # Consecutive commands are one control period apart in the follower's time, whatever the
-        # wall clock did; a lost sample spans k periods. A step is a violation only if it fits
-        # neither one period nor the k periods its stamps suggest.
+        # wall clock did; a sample lost on the bus (congestion control DROP) makes it k periods,
+        # and with tick jitter the stamps only bound k: a step is a violation only if it fits no
+        # k from 1 to one more than the periods its stamps span.
         k_stamps = max(1, int(round((stamp - t0) * 1e-9 / self.dt)))
         problems = None
-        for k in dict.fromkeys((1, k_stamps)):
+        for k in range(1, k_stamps + 2):
             problems = self._step_problems(q0, dq0, q, dq, k)
             if not problems:
                 break

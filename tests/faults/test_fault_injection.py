@@ -7,7 +7,7 @@ ticks), no command outside the FR3 limits, and the events in the recording.
 
 The default (CI) variant is :func:`test_bus_faults_in_one_scan` and
 :func:`test_nan_policy_is_rejected_every_step` (with the recording tests in
-``test_recording_survival.py``); everything else is ``@pytest.mark.slow`` (``--runslow``).
+``test_crash_recordings.py``); everything else is ``@pytest.mark.slow`` (``--runslow``).
 Known defects are ``xfail(strict=True)`` with the reason; docs/safety.md ("Fault-injection
 suite") lists every fault with its detection, reaction, deadline and test.
 """
@@ -222,7 +222,7 @@ def test_frozen_joint_states_are_detected(bench):
     run = bench.scanning_run("frozen")
     try:
         run.inject("joint states frozen (same stamp and values re-sent, 1 s)", Freeze(), ("joint_states",), 1.0,
-                   expected="HOLD/FAULT (joint_state_stale/lost)", rules=("joint_state_stale", "joint_state_lost"),
+                   expected="FAULT (joint_state_lost: no new stamp for > 100 ms)", rules=("joint_state_lost",),
                    deadline_ms=STALE_FAULT_MS, ref="inject", test=T, bug=BUG_FROZEN)
     finally:
         run.abort()

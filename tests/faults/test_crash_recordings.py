@@ -33,7 +33,7 @@ FLUSH_S = 0.5            # [recording.mcap].flush_interval_s
 
 
 def _node(name: str) -> str:
-    return f"tests/faults/test_recording_survival.py::{name}"
+    return f"tests/faults/test_crash_recordings.py::{name}"
 
 
 def _mcap(run) -> Path:
