@@ -18,7 +18,7 @@ the kinematic pose:
    by PCA over the 3 × 3 × 3 cells of ``normal_cell`` around each point) by open3d point-to-plane ICP seeded with ``T_pred``, coarse to fine
    over ``max_correspondence`` distances;
 4. **acceptance**: fitness (fraction of frame points with a model point within the final
-   correspondence distance) ≥ ``min_fitness``, RMS point-to-plane residual ≤ ``max_plane_rmse``,
+   correspondence distance) ≥ ``min_fitness``, point-to-point inlier RMSE ≤ ``max_inlier_rmse``,
    the geometry
    constrains all six degrees of freedom (smallest eigenvalue of the normalised point-to-plane
    information matrix ≥ ``min_constraint``: a flat or cylindrical patch lets ICP slide), the
@@ -89,17 +89,17 @@ class RegistrationConfig:
     normal_cell: float = param(0.0006, lo=1e-4, hi=0.005, unit="m",
                                doc="model normals: PCA over the 3 × 3 × 3 cells of this size around a point")
     max_correspondence: tuple[float, ...] = param(
-        (0.002, 0.0005), lo=1e-5, hi=0.02, unit="m",
+        (0.0015, 0.0005), lo=1e-5, hi=0.02, unit="m",
         doc="ICP correspondence distance per stage, coarse to fine (the last one scores fitness)")
     max_iterations: int = param(10, lo=1, hi=200, doc="ICP iterations per stage")
     min_fitness: float = param(0.4, lo=0.0, hi=1.0, doc="accept: fraction of frame points matched at the last stage")
-    max_plane_rmse: float = param(0.0001, lo=1e-6, hi=0.01, unit="m",
-                                  doc="accept: RMS point-to-plane residual of the matched points")
+    max_inlier_rmse: float = param(0.00025, lo=1e-6, hi=0.01, unit="m",
+                                   doc="accept: point-to-point RMSE of the matched points")
     min_constraint: float = param(0.003, lo=0.0, hi=1.0,
                                   doc="accept: smallest eigenvalue of the normalised point-to-plane information")
-    max_step_translation: float = param(0.003, lo=0.0, hi=0.05, unit="m",
+    max_step_translation: float = param(0.0015, lo=0.0, hi=0.05, unit="m",
                                         doc="accept: translation of the ICP result from the prediction")
-    max_step_rotation: float = param(0.05, lo=0.0, hi=1.0, unit="rad",
+    max_step_rotation: float = param(0.035, lo=0.0, hi=1.0, unit="rad",
                                      doc="accept: rotation of the ICP result from the prediction")
     max_translation: float = param(0.005, lo=0.0, hi=0.1, unit="m", doc="accept: translation of the total offset")
     max_rotation: float = param(0.09, lo=0.0, hi=1.0, unit="rad", doc="accept: rotation of the total offset")
@@ -360,10 +360,10 @@ class PoseCorrector:
                     inlier_rmse=float(result.inlier_rmse))
         if result.fitness < c.min_fitness:
             return self._reject("low_fitness", T_pred, t0, **info)
+        if result.inlier_rmse > c.max_inlier_rmse:
+            return self._reject("high_rmse", T_pred, t0, **info)
         info["plane_rmse"], info["constraint"] = self._residual_and_constraint(
             source, target, T, np.asarray(result.correspondence_set))
-        if info["plane_rmse"] > c.max_plane_rmse:
-            return self._reject("high_rmse", T_pred, t0, **info)
         if info["constraint"] < c.min_constraint:
             return self._reject("degenerate", T_pred, t0, **info)
         step = invert_pose(T_pred) @ T
@@ -407,9 +407,9 @@ class PoseCorrector:
         """(RMS point-to-plane residual m, smallest eigenvalue of the normalised point-to-plane
         information matrix) of the matched pairs (k, 2) at pose ``T``.
 
-        The residual is the distance along the model normal (ICP's own cost); the point-to-point
-        inlier RMSE open3d reports is dominated by the model's sampling (≈ 0.2 mm at 0.5 mm
-        cells) and says little about the fit. Information rows ``[((p − c) × n) / L, n]`` for each matched pair (p the frame point in world, n the
+        The residual is the distance along the model normal (ICP's own cost; reported, not
+        gated: gating on it at 0.1 mm instead of the point-to-point RMSE scored worse in the
+        twin table, see docs/results_registration.md). Information rows ``[((p − c) × n) / L, n]`` for each matched pair (p the frame point in world, n the
         model normal, c the matched points' centroid, L their RMS radius about it), averaged:
         translation and rotation blocks are then dimensionless and a direction the geometry
         cannot fix has eigenvalue ≈ 0 (a plane: three of them).
