@@ -179,7 +179,7 @@ def main() -> int:
     last_cpu, last_t = dict(cpu0), time.monotonic()
     phase, t_phase, t_reset = "start", time.monotonic(), 0.0
     print(f"soak: {args.minutes} min, runs in {runs}, logs in {work}")
-    print(" t_s  scans faults  rt_RSS_MB twin_RSS_MB rt_CPU% twin_CPU%  jit_p50 jit_p99 jit_max_ms  "
+    print(" t_s      state scans faults  rt_RSS_MB twin_RSS_MB rt_CPU% twin_CPU%  jit_p50 jit_p99 jit_max_ms  "
           "overruns rejected depth_dropped")
     try:
         while time.monotonic() < t_end and runtime.poll() is None:
@@ -213,13 +213,13 @@ def main() -> int:
                 st = obs.status
                 with obs.lock:
                     faults = dict(obs.faults)
-                s = {"t_s": now - t_start, "scans": scans, "resets": resets, "faults": faults,
+                s = {"t_s": now - t_start, "state": state, "scans": scans, "resets": resets, "faults": faults,
                      "rss_mb": rss, "cpu_pct": pct, "jitter_ms": {"p50": j[0], "p99": j[1], "max": j[2]},
                      "overruns": int(st.control_overruns) if st else None,
                      "messages_rejected": int(st.messages_rejected) if st else None,
                      "depth_frames_dropped": int(st.depth_frames_dropped) if st else None}
                 samples.append(s)
-                print(f"{s['t_s']:5.0f} {scans:5d} {sum(faults.values()):6d}  {rss['runtime']:9.1f} "
+                print(f"{s['t_s']:5.0f} {str(state):>9} {scans:5d} {sum(faults.values()):6d}  {rss['runtime']:9.1f} "
                       f"{rss['twin']:11.1f} {pct['runtime']:7.1f} {pct['twin']:9.1f}  {j[0]:7.2f} {j[1]:7.2f} "
                       f"{j[2]:10.2f}  {s['overruns']} {s['messages_rejected']} {s['depth_frames_dropped']}",
                       flush=True)

@@ -208,7 +208,10 @@ async def _serve(args: argparse.Namespace, cfg: RuntimeConfig, policy: OnnxPolic
     if failure is not None:
         raise failure
     _print_summary(summary, run_dir, metrics)
-    faulted = summary.termination == "fault" or service.supervisor.scan.state is ScanState.FAULT
+    # A stop on request (SIGTERM from systemd, SIGINT) brakes through a 'shutdown' fault; that
+    # is a clean stop (exit 0) unless a real fault had ended the scan before it.
+    real_faults = [f for f in summary.faults if not f.startswith("external_fault: shutdown")]
+    faulted = bool(real_faults) or (summary.termination == "fault" and not service.stop_requested)
     return 1 if faulted else 0
 
 

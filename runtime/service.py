@@ -45,8 +45,8 @@ from oralscan.drivers import bus, protocol
 from oralscan.drivers.protocol import Keys, ProtocolError
 from oralscan.drivers.transforms import so3_exp, so3_log
 from oralscan.runtime.kinematics import Kinematics
-from oralscan.runtime.observation import DepthError, DepthFrame
-from oralscan.runtime.policy import Policy, PolicyError
+from oralscan.runtime.observation import DepthFrame
+from oralscan.runtime.policy import Policy
 from oralscan.runtime.pose_history import JointStateHistory, StampError
 from oralscan.runtime.recorder import Recorder
 from oralscan.runtime.runtime_config import RuntimeConfig, pose_matrix_from_config
@@ -241,6 +241,7 @@ class RuntimeService:
 
         # hand-over from Zenoh threads
         self._joint_latest: bus.LatestSlot[bus.Received] = bus.LatestSlot()
+        self._joint_tick_ring: bus.RingBuffer[bus.Received] = bus.RingBuffer(64)  # the tick's view
         self._joint_ring: bus.RingBuffer[bus.Received] = bus.RingBuffer(JOINT_RING_CAPACITY)
         self._joint_pending: deque[bus.Received] = deque()  # drained but received after the decision time
         self._depth_latest: bus.LatestSlot[bus.Received] = bus.LatestSlot()
@@ -253,7 +254,9 @@ class RuntimeService:
         self._target_slot: bus.LatestSlot[np.ndarray] = bus.LatestSlot()
 
         # control-loop state
-        self._seen = {"joint": 0, "estop": 0, "contact": 0}
+        self._seen = {"depth": 0, "estop": 0, "contact": 0}
+        self._joint_stamp: int | None = None          # stamp of the state in _q_meas (ns)
+        self._depth_valid_recv_ns: int | None = None  # receive time of the newest decodable frame
         self._q_meas: np.ndarray | None = None
         self._dq_meas: np.ndarray | None = None
         self._joint_recv_ns: int | None = None
@@ -267,7 +270,7 @@ class RuntimeService:
         self._commands_sent = 0
         self._rejected = 0
         self._pending_latency: dict[int, int] = {}    # target seq -> depth frame receive time (ns)
-        self._latency_s: list[float] = []
+        self._latency_s: deque[float] = deque(maxlen=100_000)  # bounded: a service runs for days
         self._target_seq = 0
         self._last_depth_recv: int | None = None
         self._termination: str | None = None
@@ -280,7 +283,7 @@ class RuntimeService:
         # worker state
         self._worker_stop = threading.Event()
         self._worker_busy_since: int | None = None
-        self._perception_s: list[float] = []
+        self._perception_s: deque[float] = deque(maxlen=100_000)
         self._depth_seen = 0
         self._worker_enabled = threading.Event()
 
@@ -311,7 +314,7 @@ class RuntimeService:
     def _open_bus(self) -> None:
         k, z = self.keys, self._z
         self._subs = [
-            bus.subscribe(z, k.joint_states, protocol.JOINT_STATE, self._sink(self._joint_latest, self._joint_ring)),
+            bus.subscribe(z, k.joint_states, protocol.JOINT_STATE, self._sink(self._joint_latest, self._joint_ring, self._joint_tick_ring)),
             bus.subscribe(z, k.depth, protocol.IMAGE, self._sink(self._depth_latest, _EventSetter(self._depth_arrived))),
             bus.subscribe(z, k.camera_info, protocol.CAMERA_INFO, self._sink(self._info_latest)),
             bus.subscribe(z, k.estop, protocol.ESTOP, self._sink(self._estop_latest)),
@@ -488,12 +491,24 @@ class RuntimeService:
 
     # ------------------------------------------------------------------ control tick (loop thread)
     def _drain_inputs(self) -> None:
-        got = self._joint_latest.get_newer(self._seen["joint"])
-        if got is not None:
-            self._seen["joint"], rec = got
+        # Newest joint state that decodes and moves time forward: a malformed sample never
+        # masks the valid ones around it, and a re-sent (frozen) state is not fresh news.
+        for rec in reversed(self._joint_tick_ring.drain()):
             try:
-                _, q, dq = protocol.joint_state_arrays(rec.decode())
+                stamp, q, dq = protocol.joint_state_arrays(rec.decode())
+            except ProtocolError:
+                self._rejected += 1
+                continue
+            if self._joint_stamp is None or stamp > self._joint_stamp:
                 self._q_meas, self._dq_meas, self._joint_recv_ns = q, dq, rec.recv_ns
+                self._joint_stamp = stamp
+            break
+        got = self._depth_latest.get_newer(self._seen["depth"])
+        if got is not None:
+            self._seen["depth"], rec = got
+            try:
+                rec.decode()  # only a decodable frame counts as fresh depth
+                self._depth_valid_recv_ns = rec.recv_ns
             except ProtocolError:
                 self._rejected += 1
         got = self._estop_latest.get_newer(self._seen["estop"])
@@ -615,8 +630,7 @@ class RuntimeService:
             self._publish("status", self._status_msg(now), now)
 
     def _last_depth_recv_ns(self) -> int | None:
-        seq, rec = self._depth_latest.get()
-        return None if rec is None else rec.recv_ns
+        return self._depth_valid_recv_ns
 
     def _check_worker(self, now: int) -> None:
         since = self._worker_busy_since
@@ -710,7 +724,8 @@ class RuntimeService:
             self._depth_seen, rec = got
             try:
                 self._perceive(rec)
-            except (PolicyError, DepthError, ProtocolError, StampError, ValueError, RuntimeError) as exc:
+            except Exception as exc:  # noqa: BLE001 — thread boundary: any perception or policy
+                # failure (onnxruntime raises its own types) must latch a fault, never end the thread
                 self._loop.call_soon_threadsafe(self._worker_fault, f"{type(exc).__name__}: {exc}")
             finally:
                 self._worker_busy_since = None
@@ -895,6 +910,11 @@ class RuntimeService:
     def _fault_settled(self) -> bool:
         last = self.supervisor.last_command
         return last is None or (not np.any(last.dq) and not np.any(last.ddq))
+
+    @property
+    def stop_requested(self) -> bool:
+        """True once :meth:`request_stop` was called (SIGTERM / SIGINT)."""
+        return self._stopping
 
     def request_stop(self) -> None:
         """Ask :meth:`run` to return (SIGTERM): it brakes, finalizes the recording, closes."""

@@ -22,8 +22,8 @@ import asyncio
 import os
 import threading
 import time
+from collections import deque
 from collections.abc import Callable
-from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -55,27 +55,31 @@ def percentile_summary(values_s: list[float] | np.ndarray) -> dict[str, float]:
             "p99_ms": float(np.percentile(v, 99)), "max_ms": float(v.max())}
 
 
-@dataclass
 class TickStats:
-    """Per-tick timing of one periodic loop.
+    """Per-tick timing of one periodic loop, over the most recent ``window`` ticks.
 
     lateness_s: callback start − scheduled deadline, s. wake_s: timer-thread wake-up −
     deadline, s (the OS's share of the lateness). duration_s: callback run time, s.
-    overruns: ticks skipped because the previous one was still running.
+    ticks / overruns / late_over_2ms: totals since start (ints, never reset); overruns are
+    ticks skipped because the previous one was still running. The percentile windows are bounded
+    (default 200,000 ticks = 33 min at 100 Hz), so a service that runs for days holds constant memory.
     """
 
-    period_s: float
-    lateness_s: list[float] = field(default_factory=list)
-    wake_s: list[float] = field(default_factory=list)
-    duration_s: list[float] = field(default_factory=list)
-    overruns: int = 0
-    max_samples: int = 200_000
+    def __init__(self, period_s: float, window: int = 200_000) -> None:
+        self.period_s = period_s
+        self.lateness_s: deque[float] = deque(maxlen=window)
+        self.wake_s: deque[float] = deque(maxlen=window)
+        self.duration_s: deque[float] = deque(maxlen=window)
+        self.ticks = 0
+        self.overruns = 0
+        self.late_over_2ms = 0
 
     def add(self, lateness: float, duration: float, wake: float = 0.0) -> None:
-        if len(self.lateness_s) < self.max_samples:
-            self.lateness_s.append(lateness)
-            self.duration_s.append(duration)
-            self.wake_s.append(wake)
+        self.ticks += 1
+        self.late_over_2ms += lateness > 2e-3
+        self.lateness_s.append(lateness)
+        self.duration_s.append(duration)
+        self.wake_s.append(wake)
 
     def summary(self) -> dict[str, object]:
         """Lateness (total and its wake-up part), duration percentiles (ms), overruns, ticks later
@@ -83,10 +87,10 @@ class TickStats:
         late = np.asarray(self.lateness_s)
         return {
             "period_ms": self.period_s * 1e3,
-            "ticks": len(self.lateness_s),
+            "ticks": self.ticks,
             "overruns": self.overruns,
-            "late_over_2ms": int(np.sum(late > 2e-3)) if late.size else 0,
-            "lateness": percentile_summary(self.lateness_s),
+            "late_over_2ms": int(self.late_over_2ms),
+            "lateness": percentile_summary(late),
             "wake": percentile_summary(self.wake_s),
             "duration": percentile_summary(self.duration_s),
             "jitter": percentile_summary(np.abs(np.diff(late)) if late.size > 1 else []),

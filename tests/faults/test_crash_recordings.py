@@ -109,19 +109,10 @@ def test_sigterm_mid_scan_finalizes_the_recording(bench):
     assert shutdown, "the shutdown brake is not in the recording"
     assert at_rest_ms is not None, "the arm did not come to rest"
     assert not run.checker.violations, run.checker.violations[:5]
-    assert code in (0, 1), run.rt.log_text()[-800:]
-    if code != 0:
-        row.notes.append(f"exit status {code}: runtime/cli.py documents 0 for a stopped service "
-                         "(test_sigterm_exit_status_is_zero)")
-
-
-BUG_SIGTERM_EXIT = ("runtime/cli.py documents exit status 0 when the service was stopped, but a SIGTERM "
-                    "mid-scan exits 1: RuntimeService._shutdown faults the supervisor ('shutdown') and "
-                    "_serve returns 1 for any FAULT state, so systemd records a clean stop as a failure")
+    assert code == 0, run.rt.log_text()[-800:]
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason=BUG_SIGTERM_EXIT)
 def test_sigterm_exit_status_is_zero(bench):
     run = bench.scanning_run("sigterm_exit", direct=True, steps=2)
     run.rt.signal(signal.SIGTERM)

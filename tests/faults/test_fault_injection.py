@@ -36,10 +36,6 @@ STALE_HOLD_MS, STALE_FAULT_MS, DEPTH_HOLD_MS = 30.0, 100.0, 150.0   # runtime/co
 STEP_TIMEOUT_MS = 1000.0                                             # [perception].step_timeout_s
 GATE_MAX_MS = 500.0                                                  # DecisionGate: 0.5 s at most
 
-BUG_WORKER_DIES = ("runtime/service.py _worker catches only (PolicyError, DepthError, ProtocolError, "
-                   "StampError, ValueError, RuntimeError): any other exception from the policy "
-                   "(onnxruntime's own InvalidArgument/Fail derive from Exception; a TypeError) ends the "
-                   "perception thread silently — no fault, the scan never progresses again")
 
 
 def _node(name: str) -> str:
@@ -247,14 +243,13 @@ BUG_FROZEN = ("the supervisor judges joint-state staleness on receive times only
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason=BUG_FROZEN)
 def test_frozen_joint_states_are_detected(bench):
     T = _node("test_frozen_joint_states_are_detected")
     run = bench.scanning_run("frozen")
     try:
         run.inject("joint states frozen (same stamp and values re-sent, 1 s)", Freeze(), ("joint_states",), 1.0,
                    expected="FAULT (joint_state_lost: no new stamp for > 100 ms)", rules=("joint_state_lost",),
-                   deadline_ms=STALE_FAULT_MS, ref="inject", test=T, bug=BUG_FROZEN)
+                   deadline_ms=STALE_FAULT_MS, ref="inject", test=T)
     finally:
         run.abort()
     _assert_rows(run, [run.evaluate(w) for w in run.windows])
@@ -266,14 +261,13 @@ BUG_GARBAGE_DEPTH = ("service._last_depth_recv_ns takes the receive time of the 
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason=BUG_GARBAGE_DEPTH)
 def test_garbage_depth_holds_like_missing_depth(bench):
     T = _node("test_garbage_depth_holds_like_missing_depth")
     run = bench.scanning_run("garbage_depth")
     try:
         run.inject("depth frames replaced by garbage (0.6 s)", Garbage(), ("depth",), 0.6,
                    expected="HOLD (depth_stale)", rules=("depth_stale",), deadline_ms=DEPTH_HOLD_MS,
-                   ref="last:depth", test=T, bug=BUG_GARBAGE_DEPTH)
+                   ref="last:depth", test=T)
     finally:
         run.abort()
     _assert_rows(run, [run.evaluate(w) for w in run.windows])
@@ -286,7 +280,6 @@ BUG_MASKING = ("the control loop reads only the newest joint_states sample (bus.
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason=BUG_MASKING)
 def test_malformed_burst_on_joint_states_does_not_mask_valid_ones(bench):
     T = _node("test_malformed_burst_on_joint_states_does_not_mask_valid_ones")
 
@@ -299,7 +292,7 @@ def test_malformed_burst_on_joint_states_does_not_mask_valid_ones(bench):
     run = bench.scanning_run("joint_burst")
     try:
         run.inject("malformed burst after every valid joint state (0.5 s)", AfterEach(size=200, extra=2),
-                   ("joint_states",), 0.5, expected="PASS (valid states still used)", test=T, bug=BUG_MASKING)
+                   ("joint_states",), 0.5, expected="PASS (valid states still used)", test=T)
     finally:
         run.abort()
     _assert_rows(run, [run.evaluate(w) for w in run.windows])
@@ -412,7 +405,6 @@ def test_policy_raising_runtime_error_faults(bench):
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason=BUG_WORKER_DIES)
 @pytest.mark.parametrize("how", ["onnxruntime_error", "type_error"])
 def test_policy_raising_other_errors_faults(bench, tmp_path, how):
     T = _node(f"test_policy_raising_other_errors_faults[{how}]")
@@ -425,7 +417,7 @@ def test_policy_raising_other_errors_faults(bench, tmp_path, how):
         t = run.monitor.steps[-1][0]
     try:
         run.observe(f"policy raises ({how})", t, 5.0, expected="FAULT (external_fault: perception)",
-                    rules=("external_fault",), deadline_ms=GATE_MAX_MS, test=T, bug=BUG_WORKER_DIES)
+                    rules=("external_fault",), deadline_ms=GATE_MAX_MS, test=T)
     finally:
         run.abort()
     _assert_rows(run, [run.evaluate(w) for w in run.windows])
