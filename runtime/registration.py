@@ -409,7 +409,7 @@ class PoseCorrector:
 
         The residual is the distance along the model normal (ICP's own cost; reported, not
         gated: gating on it at 0.1 mm instead of the point-to-point RMSE scored worse in the
-        twin table, see docs/results_registration.md). Information rows ``[((p − c) × n) / L, n]`` for each matched pair (p the frame point in world, n the
+        twin table, see docs/results.md (section "Online pose correction")). Information rows ``[((p − c) × n) / L, n]`` for each matched pair (p the frame point in world, n the
         model normal, c the matched points' centroid, L their RMS radius about it), averaged:
         translation and rotation blocks are then dimensionless and a direction the geometry
         cannot fix has eigenvalue ≈ 0 (a plane: three of them).

@@ -191,7 +191,7 @@ def load_runtime_config(path: str | Path | None = None) -> RuntimeConfig:
 def default_policy_path() -> Path:
     """The shipped policy file (package data of ``oralscan.policy_models``, found by path only).
 
-    Until a trained policy ships this is ``untrained.onnx``: the paper's network with random
-    weights (its metadata says so), which exercises the whole path but does not scan well.
+    ``roboralscan.onnx``: the paper's network trained in the twin (``oralscan-train``; see
+    ``docs/training.md`` and ``policy_models/weights/roboralscan.json`` for how and how well).
     """
-    return Path(str(resources.files("oralscan.policy_models").joinpath("weights", "untrained.onnx")))
+    return Path(str(resources.files("oralscan.policy_models").joinpath("weights", "roboralscan.onnx")))

@@ -288,6 +288,11 @@ def test_depth_burst_is_superseded_not_queued():
                       for i in range(100)]
             for msg in frames:                      # far faster than 5 Hz
                 pub.put(msg)
+            # the publisher's DROP congestion control may shed the burst's tail on the sending
+            # side (that is Zenoh, not the view); the newest frame, sent again once the link is
+            # idle, must then reach the client
+            time.sleep(0.3)
+            pub.put(frames[-1])
             topic = Keys.topic(keys.depth)
             client.collect(lambda c: any(m[2].header.stamp.nanosec == 1099 for m in c.messages.get(topic, [])), 20)
         finally:

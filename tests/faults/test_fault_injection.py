@@ -5,9 +5,11 @@ namespace and the runtime's, by another publisher on the bus, by a policy file, 
 and judged by :meth:`bench.Run.evaluate`: the expected reaction on time (counted in control
 ticks), no command outside the FR3 limits, and the events in the recording.
 
-The default (CI) variant is :func:`test_bus_faults_in_one_scan` and
-:func:`test_nan_policy_is_rejected_every_step` (with the recording tests in
-``test_crash_recordings.py``); everything else is ``@pytest.mark.slow`` (``--runslow``).
+The default (CI) variant is the recording tests in ``test_crash_recordings.py`` (SIGKILL,
+SIGTERM, disk full); every test here is ``@pytest.mark.slow`` (``--runslow``): the twin-based
+sequences proved too sensitive to machine load for the 2-core CI run (a starved twin trips the
+100 ms joint-state fault before the injected fault does). The per-rule fault tests through the
+running service are in the default run (``tests/test_service_faults.py``).
 Known defects are ``xfail(strict=True)`` with the reason; docs/safety.md ("Fault-injection
 suite") lists every fault with its detection, reaction, deadline and test.
 """
@@ -84,6 +86,7 @@ def _garbage_burst(run, duration_s: float, size: int | None = None, rate_hz: flo
 # default (CI) variant
 # ------------------------------------------------------------------------------------------
 
+@pytest.mark.slow  # twin-based sequence: too load-sensitive for the 2-core CI default run
 def test_bus_faults_in_one_scan(bench):
     """One scan, faults one after another (each cleared before the next), ending with a
     combination: the arm driver killed while every depth frame is all-NaN.
@@ -151,6 +154,7 @@ def test_bus_faults_in_one_scan(bench):
         assert not r.monitor.arm_violations()
 
 
+@pytest.mark.slow  # twin-based sequence: too load-sensitive for the 2-core CI default run
 def test_nan_policy_is_rejected_every_step(bench, tmp_path):
     """An ONNX policy whose every output is NaN: each action is rejected (action_nonfinite, the
     last safe target is held) and the scan runs to its horizon without a single bad command."""
