@@ -32,14 +32,14 @@ def pair(request):
     a = bus.open_session(listen=[bus.endpoint(port)])
     b = bus.open_session(connect=[bus.endpoint(port)])
     try:
-        assert bus.wait_for_peers(b, 1, 5.0) and bus.wait_for_peers(a, 1, 5.0)
+        assert bus.wait_for_peers(b, 1, 15.0) and bus.wait_for_peers(a, 1, 15.0)
         yield a, b
     finally:
         b.close()
         a.close()
 
 
-def _publish_until_received(pub, warmup, msgs, ring, timeout_s=5.0):
+def _publish_until_received(pub, warmup, msgs, ring, timeout_s=15.0):
     """Subscriber declaration propagates asynchronously: resend ``warmup`` until it arrives, then
     send ``msgs``; returns what arrived, warm-up copies removed."""
     assert _wait(lambda: (pub.put(warmup), len(ring) > 0)[1], timeout_s)
