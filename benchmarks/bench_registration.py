@@ -3,8 +3,10 @@
 Usage::
 
     .venv/bin/python benchmarks/bench_registration.py                 # cost per frame + GIL probe
-    .venv/bin/python benchmarks/bench_registration.py --table --jaws 10 --jobs 2 \\
-        --out /tmp/reg_table                                          # the results table
+    git show HEAD~1:runtime/registration.py > /tmp/reg_old.py
+    .venv/bin/python benchmarks/bench_registration.py --baseline /tmp/reg_old.py   # + before/after
+    .venv/bin/python benchmarks/bench_registration.py --table --jaws 3 --jobs 1 \\
+        --reg '{"anchor": true}' --out /tmp/reg_table                 # the results table
 
 Every episode is a lockstep rollout (:class:`~oralscan.sim_twin.pose_errors.PerturbedRollout`)
 of the fixed scripted dense sweep on a held-out jaw (generator seeds 10000…), scanner-noise and
@@ -17,11 +19,16 @@ integration-pose surface
 error (RMS displacement of the field of view at 11.5 mm, median over frames). Cost: wall time of
 each ``PoseCorrector.correct`` call (median, p95; budget 50 ms per frame), and how late 1 ms
 timer sleeps on the main thread wake while a worker thread registers (the control loop's view).
+``--baseline FILE`` also replays the cost episode's ``correct()`` inputs (frame points, kinematic
+pose, model prefix) ``--replay`` times through the current corrector and the ``PoseCorrector`` of
+another version of ``registration.py``, interleaved frame by frame, so both see the same machine
+load.
 """
 
 from __future__ import annotations
 
 import argparse
+import importlib.util
 import json
 import multiprocessing as mp
 import sys
@@ -93,6 +100,9 @@ def run_condition(task: tuple[int, str, bool, dict]) -> dict:
                 n_points=int(len(recon)), surface_error_median=float(np.median(surf)),
                 surface_error_p95=float(np.percentile(surf, 95)),
                 accepted=corrector.accepted if corrector else 0, updates=corrector.updates if corrector else 0,
+                anchor=None if ep.anchor is None else dict(
+                    residual=ep.anchor.residual, n_frames=ep.anchor.n_frames,
+                    translation=float(np.linalg.norm(ep.anchor.T_world_model[:3, 3]))),
                 rejected=dict(corrector.rejected) if corrector else {},
                 times=[r.elapsed_s for r in ep.log.reports] if corrector else [])
 
@@ -189,6 +199,45 @@ def gil_probe(seed: int, seconds: float = 3.0) -> str:
                      for name, x in (("idle worker", idle), ("worker running correct()", busy)))
 
 
+def replay(seed: int, baseline: Path, reps: int) -> str:
+    """Median and p95 of ``correct()`` for the current and the ``baseline`` module on the same
+    recorded inputs, interleaved (each corrector keeps its own state across the episode)."""
+    ro = _rollout(seed)
+    policy = DenseSweepPolicy(ro.jaw, ro.T_world_jaw, ro.cfg.workspace, ro.kinematics)
+    inputs: list[tuple[np.ndarray, np.ndarray, int]] = []
+
+    class Recording(PoseCorrector):
+        def correct(self, points_scanner, T_world_camera_kin, model_cloud):
+            inputs.append((np.array(points_scanner), np.array(T_world_camera_kin), len(model_cloud)))
+            return super().correct(points_scanner, T_world_camera_kin, model_cloud)
+
+    ep = ro.run_perturbed(policy, ERRORS["all of the above"], Recording(RegistrationConfig(enabled=True)), seed=0)
+    model = np.asarray(ep.result.reconstruction, dtype=np.float64)
+    if ep.anchor is not None:                      # back into the model frame the corrector saw
+        P = np.linalg.inv(ep.anchor.T_world_model)
+        model = model @ P[:3, :3].T + P[:3, 3]
+    model = model.astype(np.float32)
+    spec = importlib.util.spec_from_file_location("registration_baseline", baseline)
+    old = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = old
+    spec.loader.exec_module(old)
+    correctors = {"current": PoseCorrector(RegistrationConfig(enabled=True)),
+                  f"baseline {baseline.name}": old.PoseCorrector(old.RegistrationConfig(enabled=True))}
+    times: dict[str, list[float]] = {k: [] for k in correctors}
+    for _ in range(reps):
+        for c in correctors.values():
+            c.reset()
+        for pts, T, n in inputs:
+            if len(pts) == 0:                      # empty frames: the old version raised on them
+                continue
+            for name, c in correctors.items():
+                t0 = time.perf_counter()
+                c.correct(pts, T, model[:n])
+                times[name].append(time.perf_counter() - t0)
+    return "\n".join(f"replay, {name}: median {np.median(t) * 1e3:.2f} ms, p95 {np.percentile(t, 95) * 1e3:.2f} ms "
+                     f"over {len(t)} calls" for name, t in times.items())
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--table", action="store_true", help="run every error condition (default: cost only)")
@@ -196,6 +245,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--jobs", type=int, default=1, help="worker processes")
     ap.add_argument("--reg", default="{}", help="RegistrationConfig overrides as JSON")
     ap.add_argument("--out", type=Path, default=None, help="folder for rows.json and table.md")
+    ap.add_argument("--baseline", type=Path, default=None,
+                    help="another registration.py to compare the cost with (replayed inputs, interleaved)")
+    ap.add_argument("--replay", type=int, default=3, help="replays of the recorded inputs for --baseline")
     a = ap.parse_args(argv)
     overrides = json.loads(a.reg)
     seeds = HELD_OUT_SEEDS[:a.jaws]
@@ -212,6 +264,8 @@ def main(argv: list[str] | None = None) -> int:
     print(cost(rows))
     if not a.table:
         print(gil_probe(seeds[0]))
+        if a.baseline is not None:
+            print(replay(seeds[0], a.baseline, a.replay))
     if a.table:
         md = table(rows)
         print(md)

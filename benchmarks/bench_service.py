@@ -8,11 +8,13 @@ an unbounded horizon, lets it scan for ``--duration`` seconds after the scan sta
 scan through the ``scan/stop`` query, and prints the timing report from its
 ``runtime_summary.json``: control-tick lateness (release → start) and its OS/GIL wake-up share,
 period jitter, tick cost, overruns and ticks later than 2 ms, the perception-policy step and the
-depth-frame-to-command latency (median, p95, p99). The numbers cover the whole run (approach,
+depth-frame-to-command latency (median, p95, p99). Beside the tick lateness it prints the host's
+floor over the same seconds: ``host_jitter.py``, a bare 100 Hz sleeper in its own process at the
+same scheduling priority, which no periodic loop on this host can beat. The numbers cover the whole run (approach,
 scan, retract). The paper reports none of these (it runs in simulation lockstep), so no figure is
 printed beside them. The host's load average is printed too: on a shared machine, compare runs
-made at similar load. The joint-state staleness limits are relaxed to 0.2 / 0.5 s for the
-benchmark (an overloaded host pauses the twin's joint states for over 100 ms at times).
+made at similar load. The joint-state staleness limits are twin.toml's 0.2 / 0.5 s (a shared host
+pauses the twin's joint states for over 100 ms at times).
 """
 
 from __future__ import annotations
@@ -36,14 +38,17 @@ from oralscan.runtime.runtime_config import CONFIG_DIR
 def _config(root: Path, priority: int | None) -> Path:
     text = (CONFIG_DIR / "twin.toml").read_text()
     text = text.replace("horizon = 150", "horizon = 100000\nfar_patience = 10000")
-    # a timing run, not a safety check: an overloaded host pauses the twin's joint states for
-    # >100 ms at times, which would (rightly) end the scan with a stale-joint-state fault
-    text += "\n[safety.staleness]\njoint_state_hold_s = 0.2\njoint_state_fault_s = 0.5\n"
     if priority is not None:
         text = re.sub(r"^realtime_priority = \d+", f"realtime_priority = {priority}", text, flags=re.M)
     path = root / "bench.toml"
     path.write_text(text)
     return path
+
+
+def _priority(cfg: Path) -> int:
+    """The ``[control].realtime_priority`` of the benchmark's config (the probe runs at it too)."""
+    m = re.search(r"^realtime_priority\s*=\s*(\d+)", cfg.read_text(), flags=re.M)
+    return int(m.group(1)) if m else 0
 
 
 def _status(session, keys: Keys) -> int | None:
@@ -54,17 +59,28 @@ def _status(session, keys: Keys) -> int | None:
     return int(replies[0].state) if replies else None
 
 
-def _drive(proc: subprocess.Popen, port: int, keys: Keys, duration: float) -> None:
-    """Wait for the scan to start, let it run ``duration`` s, then stop it (scan/stop)."""
+def _drive(proc: subprocess.Popen, port: int, keys: Keys, duration: float, priority: int) -> dict | None:
+    """Wait for the scan to start, let it run ``duration`` s beside the host-jitter probe
+    (``host_jitter.py`` at ``priority``, a process of its own), then stop it (scan/stop).
+    Returns the probe's result (None if the scan never started)."""
+    probe = None
     with bus.open_session(connect=[bus.endpoint(port)]) as session:  # peer: retries until it listens
         deadline = time.monotonic() + 180.0
         while _status(session, keys) != 2 and proc.poll() is None and time.monotonic() < deadline:
             time.sleep(0.5)
+        if proc.poll() is None:
+            probe = subprocess.Popen([sys.executable, str(Path(__file__).with_name("host_jitter.py")),
+                                      "--duration", str(duration), "--priority", str(priority), "--json"],
+                                     stdout=subprocess.PIPE, text=True)
         started = time.monotonic()
         while proc.poll() is None and time.monotonic() - started < duration:
             time.sleep(0.5)
         if proc.poll() is None:
             bus.request(session, keys.scan_stop, protocol.RUNTIME_STATUS, timeout_s=5.0)
+    if probe is None:
+        return None
+    out, _ = probe.communicate(timeout=duration + 30)
+    return json.loads(out) if probe.returncode == 0 else None
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -82,7 +98,7 @@ def main(argv: list[str] | None = None) -> int:
                              "--config", str(cfg), "--runs", str(root), "--listen", bus.endpoint(port),
                              "--quiet"], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     try:
-        _drive(proc, port, keys, args.duration)
+        host = _drive(proc, port, keys, args.duration, _priority(cfg))
     except BaseException:
         proc.terminate()  # the runtime stops its twin on SIGTERM
         proc.wait(timeout=60)
@@ -106,6 +122,9 @@ def main(argv: list[str] | None = None) -> int:
     print(f"control loop 100 Hz: {c['ticks']} ticks, overruns {c['overruns']}, "
           f"ticks later than 2 ms {c['late_over_2ms']}")
     print(row("tick lateness", c["lateness"]))
+    if host is not None:
+        print(row("host floor: bare sleeper", host["lateness"]) +
+              f"  (later than 2 ms: {host['late_over_2ms']} of {host['wakeups']}; same seconds, own process)")
     print(row("  of which timer wake-up", c["wake"]))
     print(row("period jitter |dT - 10 ms|", c["jitter"]))
     print(row("tick cost", c["duration"]))

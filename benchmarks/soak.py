@@ -8,7 +8,10 @@ the twin (``python -m oralscan.sim_twin.node``, a peer connected to it, at SCHED
 allowed, as the FR3 driver unit runs); the runtime (``oralscan-runtime --robot fr3`` in serve
 mode, a client of the router; control tick at SCHED_FIFO 20). This script starts a scan with the
 ``scan/start`` query, waits for it to end (done → retract → idle), resets after a fault
-(``reset`` query) and starts the next, until the time is up; then SIGTERM.
+(``reset`` query) and starts the next, until the time is up; then SIGTERM. A fault whose reset
+stays refused for ``STUCK_S`` (the scanner left in contact with the jaw: the runtime rightly
+refuses to move while contact persists, and an operator would free it by hand) restarts the twin
+at its ready pose; the restarts are counted, and the twin's RSS slope covers its last process.
 
 Every ``--every`` seconds it prints one line: scans finished, faults (by rule), RSS and CPU of
 the runtime and the twin, the jitter of the runtime's ``joint_command`` stream as it arrives on the
@@ -16,6 +19,10 @@ bus (inter-arrival time minus the 10 ms period: median, p99, max), and the runti
 from its status (control overruns, rejected messages, dropped depth frames). At the end: the RSS
 slope over the run after warm-up (MB per hour; "no growth" when |slope| × 30 min < 5 MB) and the
 runtime's final ``runtime_summary.json`` control timing.
+
+The joint-state staleness limits are twin.toml's 0.2 / 0.5 s (on a shared or virtualised host
+the twin's joint states pause for over 100 ms at times, and every such pause would fault the
+scan); ``--shipped-staleness`` uses the FR3's 30 / 100 ms instead.
 """
 
 from __future__ import annotations
@@ -43,6 +50,7 @@ STATES = {0: "idle", 1: "approach", 2: "scanning", 3: "done", 4: "fault", 5: "re
 NS = "oralscan"
 PERIOD_S = 0.01
 GROWTH_LIMIT_MB = 5.0   # per 30 min
+STUCK_S = 30.0          # s in FAULT with every reset refused before the twin is restarted
 
 
 def _proc_sample(pid: int) -> tuple[float, float]:
@@ -104,7 +112,14 @@ class Observer:
             s.undeclare()
 
 
-def _config(path: Path, endpoint: str, horizon: int) -> Path:
+def _die_with_parent() -> None:
+    """In a child before exec: SIGTERM when this script dies, so no twin or runtime is orphaned
+    on the router's port (Linux PR_SET_PDEATHSIG)."""
+    import ctypes
+    ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)
+
+
+def _config(path: Path, endpoint: str, horizon: int, shipped_staleness: bool) -> Path:
     text = (CONFIG_DIR / "twin.toml").read_text()
     start = text.index("[bus]")
     end = text.index("\n[", start + 1)
@@ -115,6 +130,9 @@ def _config(path: Path, endpoint: str, horizon: int) -> Path:
     else:
         text = text.replace("[control]\n", "[control]\nrealtime_priority = 20\n", 1)
     text = text.replace("[session]\nhorizon = 150", f"[session]\nhorizon = {horizon}")
+    if shipped_staleness:  # the FR3's limits instead of twin.toml's 0.2 / 0.5 s
+        text = re.sub(r"^joint_state_hold_s\s*=.*$", "joint_state_hold_s = 0.03", text, flags=re.M)
+        text = re.sub(r"^joint_state_fault_s\s*=.*$", "joint_state_fault_s = 0.1", text, flags=re.M)
     path.write_text(text)
     return path
 
@@ -143,6 +161,8 @@ def main() -> int:
     p.add_argument("--horizon", type=int, default=150, help="decisions per scan")
     p.add_argument("--runs", type=Path, default=None, help="run folders (default: a temporary folder)")
     p.add_argument("--out", type=Path, default=None, help="write the samples and the verdict as JSON")
+    p.add_argument("--shipped-staleness", action="store_true",
+                   help="the FR3's joint-state limits (30 / 100 ms) instead of twin.toml's 0.2 / 0.5 s")
     args = p.parse_args()
 
     work = Path(tempfile.mkdtemp(prefix="oralscan_soak_"))
@@ -154,17 +174,25 @@ def main() -> int:
     if os.geteuid() == 0:
         twin_cmd = ["chrt", "-f", "10", *twin_cmd]
     logs = [open(work / "twin.log", "w"), open(work / "runtime.log", "w")]
-    twin = subprocess.Popen(twin_cmd, stdout=logs[0], stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL)
     watcher = bus.LivelinessWatcher(hub, keys)
-    if not (watcher.wait("fr3_driver", timeout_s=90) and watcher.wait("scanner_driver", timeout_s=90)):
+
+    def start_twin() -> subprocess.Popen | None:
+        proc = subprocess.Popen(twin_cmd, stdout=logs[0], stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
+                                preexec_fn=_die_with_parent)
+        if watcher.wait("fr3_driver", timeout_s=90) and watcher.wait("scanner_driver", timeout_s=90):
+            return proc
         print("the twin did not come up", file=sys.stderr)
-        twin.kill()
+        proc.kill()
+        return None
+
+    twin = start_twin()
+    if twin is None:
         return 2
     time.sleep(3.0)  # the twin's first seconds have long pauses
     runtime = subprocess.Popen(
         [str(Path(sys.executable).parent / "oralscan-runtime"), "--robot", "fr3", "--config",
-         str(_config(work / "runtime.toml", endpoint, args.horizon)), "--runs", str(runs), "--quiet"],
-        stdout=logs[1], stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL)
+         str(_config(work / "runtime.toml", endpoint, args.horizon, args.shipped_staleness)), "--runs", str(runs), "--quiet"],
+        stdout=logs[1], stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, preexec_fn=_die_with_parent)
     obs = Observer(hub, keys)
     watcher.wait("runtime", timeout_s=60)
     time.sleep(1.0)
@@ -172,12 +200,13 @@ def main() -> int:
     samples = []
     scans = 0      # scans that ended (finished or faulted and reset)
     resets = 0
+    twin_restarts = 0
     t_start = time.monotonic()
     t_end = t_start + args.minutes * 60.0
     next_report = t_start + args.every
     cpu0 = {"runtime": _proc_sample(runtime.pid)[1], "twin": _proc_sample(twin.pid)[1]}
     last_cpu, last_t = dict(cpu0), time.monotonic()
-    phase, t_phase, t_reset = "start", time.monotonic(), 0.0
+    phase, t_phase, t_reset, t_fault = "start", time.monotonic(), 0.0, None
     print(f"soak: {args.minutes} min, runs in {runs}, logs in {work}")
     print(" t_s      state scans faults  rt_RSS_MB twin_RSS_MB rt_CPU% twin_CPU%  jit_p50 jit_p99 jit_max_ms  "
           "overruns rejected depth_dropped")
@@ -185,15 +214,25 @@ def main() -> int:
         while time.monotonic() < t_end and runtime.poll() is None:
             state = obs.state()
             if phase == "start":
-                if _query(hub, keys.scan_start) == "idle":
+                if state in (None, "idle") and _query(hub, keys.scan_start) == "idle":
                     phase, t_phase = "wait_busy", time.monotonic()
             elif phase == "wait_busy":
                 if state not in (None, "idle"):
                     phase = "busy"
                 elif time.monotonic() - t_phase > 10.0:
                     phase = "start"          # the start was refused or lost: ask again
-            if state == "fault" and phase in ("busy", "recovering", "wait_busy") \
-                    and time.monotonic() - t_reset > 2.0:
+            t_fault = (t_fault or time.monotonic()) if state == "fault" else None
+            if t_fault is not None and time.monotonic() - t_fault > STUCK_S:
+                # resets refused all along (the scanner stays in contact with the jaw): the
+                # operator would free it by hand; here a fresh twin starts at the ready pose
+                twin.send_signal(signal.SIGTERM)
+                twin.wait(timeout=30)
+                twin = start_twin()
+                if twin is None:
+                    break
+                twin_restarts += 1
+                t_fault = time.monotonic()
+            if state == "fault" and time.monotonic() - t_reset > 2.0:
                 time.sleep(1.0)                   # let the brake finish, then acknowledge
                 t_reset = time.monotonic()
                 if not _query(hub, keys.reset).startswith(("error", "no reply")):
@@ -213,7 +252,8 @@ def main() -> int:
                 st = obs.status
                 with obs.lock:
                     faults = dict(obs.faults)
-                s = {"t_s": now - t_start, "state": state, "scans": scans, "resets": resets, "faults": faults,
+                s = {"t_s": now - t_start, "state": state, "scans": scans, "resets": resets,
+                     "twin_restarts": twin_restarts, "faults": faults,
                      "rss_mb": rss, "cpu_pct": pct, "jitter_ms": {"p50": j[0], "p99": j[1], "max": j[2]},
                      "overruns": int(st.control_overruns) if st else None,
                      "messages_rejected": int(st.messages_rejected) if st else None,
@@ -234,12 +274,13 @@ def main() -> int:
                 runtime.wait()
         obs.close()
         watcher.close()
-        twin.send_signal(signal.SIGTERM)
-        try:
-            twin.wait(timeout=15)
-        except subprocess.TimeoutExpired:
-            twin.kill()
-            twin.wait()
+        if twin is not None:
+            twin.send_signal(signal.SIGTERM)
+            try:
+                twin.wait(timeout=15)
+            except subprocess.TimeoutExpired:
+                twin.kill()
+                twin.wait()
         hub.close()
         for f in logs:
             f.close()
@@ -247,7 +288,8 @@ def main() -> int:
     verdict = _verdict(samples)
     summaries = sorted(runs.glob("*/runtime_summary.json"))
     control = json.loads(summaries[-1].read_text().replace("NaN", "null")).get("control", {}) if summaries else {}
-    print(f"\nscans finished {scans}, resets {resets}, faults by rule {samples[-1]['faults'] if samples else {}}")
+    print(f"\nscans finished {scans}, resets {resets}, twin restarts {twin_restarts}, "
+          f"faults by rule {samples[-1]['faults'] if samples else {}}")
     for name, v in verdict.items():
         print(f"{name}: RSS {v['first_mb']:.1f} → {v['last_mb']:.1f} MB, slope {v['slope_mb_per_h']:+.1f} MB/h "
               f"→ {v['growth']}")
@@ -257,7 +299,8 @@ def main() -> int:
               f"p50/p99/max {lat.get('p50_ms')}/{lat.get('p99_ms')}/{lat.get('max_ms')} ms")
     if args.out is not None:
         args.out.write_text(json.dumps({"samples": samples, "verdict": verdict, "control": control,
-                                        "scans": scans, "resets": resets}, indent=2))
+                                        "scans": scans, "resets": resets, "twin_restarts": twin_restarts},
+                                       indent=2))
     return 0
 
 
@@ -266,9 +309,13 @@ def _verdict(samples: list[dict]) -> dict[str, dict]:
     out = {}
     if len(samples) < 4:
         return out
-    keep = samples[len(samples) // 5:]
-    t = np.array([s["t_s"] for s in keep]) / 3600.0
     for name in ("runtime", "twin"):
+        keep = samples[len(samples) // 5:]
+        if name == "twin":  # a restarted twin is a new process: its own samples only
+            keep = [s for s in keep if s["twin_restarts"] == samples[-1]["twin_restarts"]]
+            if len(keep) < 4:
+                continue
+        t = np.array([s["t_s"] for s in keep]) / 3600.0
         rss = np.array([s["rss_mb"][name] for s in keep])
         slope = float(np.polyfit(t, rss, 1)[0])
         out[name] = {"first_mb": float(samples[0]["rss_mb"][name]), "last_mb": float(samples[-1]["rss_mb"][name]),

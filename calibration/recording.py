@@ -182,7 +182,9 @@ def load_views(path: str | Path, max_frames_per_view: int = 3) -> CollectedData:
 def _view(path, mark: dict[str, int], joints, depths, K, max_frames: int) -> CollectedView:
     lo, hi, i = int(mark["start_ns"]), int(mark["end_ns"]), int(mark["view"])
     js = [(q, dq) for t, q, dq in joints if lo <= t <= hi]
-    ds = [d for t, d in depths if lo <= t <= hi][-max_frames:]
+    # a frame stamped at the window's opening was already counted then (the sequencer waits for
+    # frames_per_view frames newer than it), so the window's frames are those after its start
+    ds = [d for t, d in depths if lo < t <= hi][-max_frames:]
     if not js or not ds or K is None:
         raise RecordingError(f"{path}: view {i} has {len(js)} joint states and {len(ds)} depth "
                              f"frames{'' if K is not None else ' and no camera_info'} in its "

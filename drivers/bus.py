@@ -35,7 +35,7 @@ from .protocol import Keys, ProtocolError
 __all__ = [
     "endpoint", "open_session", "wait_for_peers", "encoding_for", "Publisher", "Received",
     "subscribe", "LatestSlot", "RingBuffer", "declare_alive", "LivelinessWatcher", "request",
-    "reply", "SecuritySource",
+    "reply", "SecuritySource", "source_text",
 ]
 
 T = TypeVar("T")
@@ -65,6 +65,11 @@ def open_session(listen: Iterable[str] = (), connect: Iterable[str] = (), mode: 
                  security: SecuritySource | None = None) -> zenoh.Session:
     """Open a Zenoh session with multicast scouting off and explicit endpoints.
 
+    Zenoh's shared-memory transport is off: with it on (Zenoh's default) every process keeps a
+    16 MiB pool in /dev/shm and maps its peers' pools, and a peer that restarts leaves its old
+    pool mapped in the others — the soak measured the runtime's RSS growing ~16 MB per twin
+    restart. Loopback TCP carries the 70 kB depth frames at 20 Hz with room to spare.
+
     Args:
         listen: endpoints to listen on, e.g. ``(endpoint(7420),)``.
         connect: endpoints to connect to.
@@ -84,6 +89,7 @@ def open_session(listen: Iterable[str] = (), connect: Iterable[str] = (), mode: 
     entries: dict[str, Any] = {
         "mode": mode,
         "scouting/multicast/enabled": False,
+        "transport/shared_memory/enabled": False,
         "listen/endpoints": list(listen),
         "connect/endpoints": list(connect),
     }
@@ -118,6 +124,12 @@ class Publisher:
     Congestion control is DROP by default (a slow network drops samples rather than blocking
     the caller); ``block=True`` makes ``put`` wait instead (offline replay that must lose
     nothing). ``express`` sends each sample at once instead of batching.
+
+    Every sample carries Zenoh source info (this publisher's entity id and a sequence number),
+    so a receiver can tell publishers on the same key apart (:attr:`Received.source`): the FR3
+    driver follows one ``joint_command`` publisher at a time. It identifies, it does not
+    authenticate (anyone can forge it); access control (drivers/security.py) is what keeps
+    strangers out.
     """
 
     def __init__(self, session: zenoh.Session, key: str, typename: str, *, express: bool = True,
@@ -130,19 +142,23 @@ class Publisher:
             key, encoding=encoding_for(typename),
             congestion_control=zenoh.CongestionControl.BLOCK if block else zenoh.CongestionControl.DROP,
             priority=priority, express=express)
+        self.source_id = source_text(self._pub.id)
+        """This publisher's identity as receivers see it in :attr:`Received.source`."""
+
+    def _put(self, payload: bytes) -> None:
+        self._pub.put(payload, source_info=zenoh.SourceInfo(self._pub.id, self.sent))
+        self.sent += 1
 
     def put(self, msg: Any) -> bytes:
         """Encode (validating) and publish ``msg``; returns the payload bytes sent."""
         payload = protocol.encode(self.typename, msg)
-        self._pub.put(payload)
-        self.sent += 1
+        self._put(payload)
         return payload
 
     def put_payload(self, payload: bytes) -> None:
         """Publish already-encoded bytes (e.g. replayed ones) after checking they decode."""
         protocol.decode(self.typename, payload)
-        self._pub.put(payload)
-        self.sent += 1
+        self._put(payload)
 
     @property
     def matched(self) -> bool:
@@ -165,6 +181,8 @@ class Received:
         schema: the schema the sender declared (parsed from the encoding, or the raw encoding
             text when it is not ``application/cdr;<type>``, so :meth:`decode` refuses it).
         recv_ns: ``time.time_ns()`` when the callback ran.
+        source: the publishing entity (``"<zid>/<eid>"``, :func:`source_text`) when the sender
+            attached Zenoh source info (every :class:`Publisher` does), else None.
     """
 
     key: str
@@ -172,10 +190,16 @@ class Received:
     payload: bytes
     schema: str
     recv_ns: int
+    source: str | None = None
 
     def decode(self) -> Any:
         """The validated message; raises ProtocolError if the payload is malformed."""
         return protocol.decode(self.typename, self.payload, self.schema)
+
+
+def source_text(entity: zenoh.EntityGlobalId) -> str:
+    """A publisher's identity as text: ``"<session zid>/<entity id>"``."""
+    return f"{entity.zid}/{entity.eid}"
 
 
 def _schema_text(encoding: zenoh.Encoding) -> str:
@@ -197,8 +221,10 @@ def subscribe(session: zenoh.Session, key: str, typename: str,
     def on_sample(sample: zenoh.Sample) -> None:
         if sample.kind != zenoh.SampleKind.PUT:
             return
+        info = sample.source_info
         sink(Received(str(sample.key_expr), typename, sample.payload.to_bytes(),
-                      _schema_text(sample.encoding), time.time_ns()))
+                      _schema_text(sample.encoding), time.time_ns(),
+                      source_text(info.source_id) if info is not None and info.source_id is not None else None))
 
     return session.declare_subscriber(key, on_sample)
 

@@ -21,7 +21,10 @@ type, :class:`ProtocolError` (a ``ValueError``), for anything malformed:
   ±Inf and negative depths are refused) and ``PolicyStep.raw_action`` (the raw policy output is
   recorded as produced, so a non-finite action can be shown in the recording);
 - unit quaternions, enumerations against the constants of the ``.msg`` files, time stamps with
-  ``sec >= 0`` and ``nanosec < 1e9``.
+  ``sec >= 0`` and ``nanosec < 1e9``;
+- ToothCoverage: equal array lengths, distinct FDI tooth ids 11..48, coverage in 0..1;
+  MemoryVoxels: a grid shape of >= 1 voxels per axis, a voxel size > 0, voxel indices strictly
+  ascending, inside the grid and occupied / frontier disjoint.
 
 Conventions: stamps are int nanoseconds (:func:`time_msg` / :func:`stamp_ns`); ROS quaternions
 are (x, y, z, w); ``T_a_b`` (4, 4) maps points in frame b into frame a.
@@ -48,11 +51,14 @@ __all__ = [
     "MAX_PAYLOAD_BYTES", "CDR_ENCODING",
     "JOINT_STATE", "IMAGE", "CAMERA_INFO", "POSE_STAMPED", "TF_MESSAGE", "POINT_CLOUD2", "STRING",
     "RUNTIME_STATUS", "ARM_STATUS", "ESTOP", "CONTACT_EVENT", "POLICY_STEP", "SAFETY_EVENT",
+    "TOOTH_COVERAGE", "MEMORY_VOXELS",
     "typestore", "msg_class", "msgdef", "make", "encode", "decode", "validate",
     "schema_from_encoding", "time_msg", "stamp_ns", "header",
     "joint_state", "joint_state_arrays", "depth_image", "depth_array", "camera_info",
     "camera_info_arrays", "pose_stamped", "pose_matrix", "pose_msg", "tf_message", "tf_transforms",
     "pointcloud2", "pointcloud2_arrays", "quat_from_matrix", "matrix_from_quat",
+    "ToothCoverage", "tooth_coverage", "tooth_coverage_arrays", "encode_tooth_coverage",
+    "decode_tooth_coverage", "MemoryVoxels", "memory_voxels", "memory_voxels_arrays",
 ]
 
 N_JOINTS = len(JOINT_NAMES)
@@ -73,6 +79,8 @@ ESTOP = "oralscan_msgs/msg/EStop"
 CONTACT_EVENT = "oralscan_msgs/msg/ContactEvent"
 POLICY_STEP = "oralscan_msgs/msg/PolicyStep"
 SAFETY_EVENT = "oralscan_msgs/msg/SafetyEvent"
+TOOTH_COVERAGE = "oralscan_msgs/msg/ToothCoverage"
+MEMORY_VOXELS = "oralscan_msgs/msg/MemoryVoxels"
 
 _KIB = 1024
 _MIB = 1024 * 1024
@@ -90,6 +98,8 @@ MAX_PAYLOAD_BYTES: Mapping[str, int] = {
     CONTACT_EVENT: 4 * _KIB,
     POLICY_STEP: 1 * _KIB,
     SAFETY_EVENT: 16 * _KIB,
+    TOOTH_COVERAGE: 16 * _KIB,
+    MEMORY_VOXELS: 16 * _MIB,         # 4 Mi indices: any grid of <= 4 000 000 voxels fits
 }
 """Largest accepted CDR payload per type, bytes; larger payloads are refused unparsed."""
 
@@ -141,6 +151,8 @@ class Keys:
     cloud: str = field(init=False)
     tf: str = field(init=False)
     contact: str = field(init=False)
+    tooth_coverage: str = field(init=False)
+    memory_voxels: str = field(init=False)
     # queries
     scan_start: str = field(init=False)
     scan_stop: str = field(init=False)
@@ -163,6 +175,7 @@ class Keys:
             estop=f"{ns}/runtime/estop", tcp_target=f"{ns}/runtime/tcp_target",
             policy_step=f"{ns}/runtime/policy_step", safety_event=f"{ns}/runtime/safety_event",
             cloud=f"{ns}/runtime/cloud", tf=f"{ns}/tf", contact=f"{ns}/twin/contact",
+            tooth_coverage=f"{ns}/twin/coverage", memory_voxels=f"{ns}/runtime/memory_voxels",
             scan_start=f"{ns}/runtime/scan/start", scan_stop=f"{ns}/runtime/scan/stop",
             status_query=f"{ns}/runtime/status", reset=f"{ns}/runtime/reset",
             arm_recover=f"{ns}/arm/recover", alive_prefix=f"{ns}/alive",
@@ -219,6 +232,8 @@ TOPIC_TYPES: Mapping[str, str] = {
     "cloud": POINT_CLOUD2,            # accumulated reconstruction, every N steps
     "tf": TF_MESSAGE,
     "contact": CONTACT_EVENT,         # twin only
+    "tooth_coverage": TOOTH_COVERAGE, # twin only: the evaluator's per-tooth coverage, each scored step
+    "memory_voxels": MEMORY_VOXELS,   # occupied + frontier voxels of the memory, <= 1 Hz by default
 }
 """Keys attribute name → message type of that topic."""
 
@@ -599,6 +614,48 @@ def _validate_safety_event(typename: str, msg: Any) -> None:
     _check_enum(typename, msg, "reaction", "REACTION_")
 
 
+_FDI_MIN, _FDI_MAX = 11, 48
+
+
+def _validate_tooth_coverage(typename: str, msg: Any) -> None:
+    ids = np.asarray(msg.tooth_ids, dtype=np.int64)
+    cov = np.asarray(msg.coverage, dtype=np.float64)
+    if not len(ids) == len(cov) == len(msg.centroids):
+        _fail(typename, f"{len(ids)} tooth ids, {len(cov)} coverage values and {len(msg.centroids)} "
+                        "centroids must match")
+    if np.any((ids < _FDI_MIN) | (ids > _FDI_MAX)) or len(np.unique(ids)) != len(ids):
+        _fail(typename, f"tooth_ids {ids.tolist()} must be distinct FDI numbers {_FDI_MIN}..{_FDI_MAX}")
+    scalars = np.array([msg.c_teeth, msg.c_adj_gum, msg.avg_coverage], dtype=np.float64)
+    if np.any((cov < 0) | (cov > 1)) or np.any((scalars < 0) | (scalars > 1)):
+        _fail(typename, f"coverage {cov.tolist()}, c_teeth {msg.c_teeth}, c_adj_gum {msg.c_adj_gum} and "
+                        f"avg_coverage {msg.avg_coverage} must lie in 0..1")
+
+
+def _check_voxel_indices(typename: str, name: str, flat: np.ndarray, n_voxels: int) -> None:
+    if flat.size > 1 and not np.all(flat[1:] > flat[:-1]):
+        bad = int(np.argmax(flat[1:] <= flat[:-1]))
+        _fail(typename, f"{name} indices must be strictly ascending: [{bad}] = {int(flat[bad])}, "
+                        f"[{bad + 1}] = {int(flat[bad + 1])}")
+    if flat.size and int(flat[-1]) >= n_voxels:
+        _fail(typename, f"{name} index {int(flat[-1])} is outside the grid of {n_voxels} voxels")
+
+
+def _validate_memory_voxels(typename: str, msg: Any) -> None:
+    shape = [int(n) for n in msg.shape]
+    if len(shape) != 3 or min(shape) < 1:
+        _fail(typename, f"shape = {shape} must be 3 voxel counts >= 1")
+    if not msg.voxel_size > 0:
+        _fail(typename, f"voxel_size = {msg.voxel_size} m must be > 0")
+    n_voxels = shape[0] * shape[1] * shape[2]
+    occupied = np.asarray(msg.occupied, dtype=np.int64)
+    frontier = np.asarray(msg.frontier, dtype=np.int64)
+    _check_voxel_indices(typename, "occupied", occupied, n_voxels)
+    _check_voxel_indices(typename, "frontier", frontier, n_voxels)
+    both = np.intersect1d(occupied, frontier, assume_unique=True)
+    if both.size:
+        _fail(typename, f"{both.size} voxels are both occupied and frontier (first: {int(both[0])})")
+
+
 _VALIDATORS: Mapping[str, Callable[[str, Any], None]] = {
     JOINT_STATE: _validate_joint_state,
     IMAGE: _validate_image,
@@ -611,6 +668,8 @@ _VALIDATORS: Mapping[str, Callable[[str, Any], None]] = {
     CONTACT_EVENT: _validate_contact,
     POLICY_STEP: _validate_policy_step,
     SAFETY_EVENT: _validate_safety_event,
+    TOOTH_COVERAGE: _validate_tooth_coverage,
+    MEMORY_VOXELS: _validate_memory_voxels,
 }
 
 
@@ -880,3 +939,141 @@ def pointcloud2_arrays(msg: Any) -> tuple[int, np.ndarray, dict[str, np.ndarray]
     table = np.frombuffer(np.asarray(msg.data, dtype=np.uint8).tobytes(), dtype=dtype)
     points = np.stack([table[a].astype(np.float32) for a in ("x", "y", "z")], axis=1)
     return stamp_ns(msg), points, {n: table[n].astype(np.float32) for n in names[3:]}
+
+
+@dataclass(frozen=True)
+class ToothCoverage:
+    """The twin evaluator's per-tooth coverage (``ToothCoverage.msg``, on :attr:`Keys.tooth_coverage`).
+
+    Attributes:
+        stamp_ns: int ns, capture time of the scored step's depth frame.
+        step_index: decision steps scored so far.
+        tooth_ids: (K,) FDI numbers 11..48, distinct. coverage: (K,) 0..1, same order.
+        centroids: (K, 3) m, each tooth's reference-surface centroid in world.
+        c_teeth, c_adj_gum, avg_coverage: 0..1 (c̄ = ½(c_teeth + c_adj_gum)). tau_cov: m.
+    """
+
+    stamp_ns: int
+    step_index: int
+    tooth_ids: np.ndarray
+    coverage: np.ndarray
+    centroids: np.ndarray
+    c_teeth: float
+    c_adj_gum: float
+    avg_coverage: float
+    tau_cov: float
+
+
+def _f32(value: Any) -> float:
+    """``value`` rounded to float32 (what a float32 field carries), as a Python float."""
+    return float(np.float32(value))
+
+
+def tooth_coverage(tc: ToothCoverage) -> Any:
+    """The validated ``ToothCoverage`` message (frame_id = world) of ``tc``.
+
+    Raises:
+        ProtocolError: unequal lengths, tooth ids outside 11..48 or repeated, coverage outside
+            0..1, non-finite values.
+    """
+    Point = msg_class("geometry_msgs/msg/Point")
+    centroids = np.asarray(tc.centroids, dtype=np.float64).reshape(-1, 3)
+    msg = msg_class(TOOTH_COVERAGE)(
+        header=header(tc.stamp_ns, "world"), step_index=int(tc.step_index),
+        tooth_ids=np.asarray(tc.tooth_ids).astype(np.uint8),
+        coverage=np.asarray(tc.coverage, dtype=np.float32).reshape(-1),
+        centroids=[Point(x=float(p[0]), y=float(p[1]), z=float(p[2])) for p in centroids],
+        c_teeth=_f32(tc.c_teeth), c_adj_gum=_f32(tc.c_adj_gum), avg_coverage=_f32(tc.avg_coverage),
+        tau_cov=_f32(tc.tau_cov))
+    if not np.array_equal(np.asarray(msg.tooth_ids, dtype=np.int64), np.asarray(tc.tooth_ids).astype(np.int64)):
+        raise ProtocolError(f"{TOOTH_COVERAGE}: tooth_ids {np.asarray(tc.tooth_ids).tolist()} do not fit uint8")
+    validate(TOOTH_COVERAGE, msg)
+    return msg
+
+
+def tooth_coverage_arrays(msg: Any) -> ToothCoverage:
+    """The :class:`ToothCoverage` of a validated ``ToothCoverage`` message (float64 copies)."""
+    return ToothCoverage(
+        stamp_ns(msg), int(msg.step_index), np.asarray(msg.tooth_ids, dtype=np.int64),
+        np.asarray(msg.coverage, dtype=np.float64),
+        np.array([[p.x, p.y, p.z] for p in msg.centroids], dtype=np.float64).reshape(-1, 3),
+        float(msg.c_teeth), float(msg.c_adj_gum), float(msg.avg_coverage), float(msg.tau_cov))
+
+
+def encode_tooth_coverage(tc: ToothCoverage) -> bytes:
+    """CDR bytes of ``tc`` (:func:`tooth_coverage` then :func:`encode`); raises ProtocolError."""
+    return encode(TOOTH_COVERAGE, tooth_coverage(tc))
+
+
+def decode_tooth_coverage(payload: bytes | bytearray | memoryview, schema: str | None = None) -> ToothCoverage:
+    """:func:`decode` a ``ToothCoverage`` payload into a :class:`ToothCoverage`; raises ProtocolError."""
+    return tooth_coverage_arrays(decode(TOOTH_COVERAGE, payload, schema))
+
+
+@dataclass(frozen=True)
+class MemoryVoxels:
+    """The memory's occupied and frontier voxels (``MemoryVoxels.msg``, on :attr:`Keys.memory_voxels`).
+
+    Attributes:
+        stamp_ns: int ns, capture time of the newest frame in the memory.
+        step_index: decision steps taken so far.
+        origin: (3,) m, world position of the grid's minimum corner. voxel_size: m.
+        shape: (nx, ny, nz) voxel counts.
+        occupied, frontier: (n,) / (m,) int64 flat C-order indices ``(i·ny + j)·nz + k``, ascending.
+    """
+
+    stamp_ns: int
+    step_index: int
+    origin: np.ndarray
+    voxel_size: float
+    shape: tuple[int, int, int]
+    occupied: np.ndarray
+    frontier: np.ndarray
+
+    def ijk(self, which: str) -> np.ndarray:
+        """(n, 3) int64 voxel indices of ``which`` (``"occupied"`` or ``"frontier"``)."""
+        flat = {"occupied": self.occupied, "frontier": self.frontier}[which]
+        return np.stack(np.unravel_index(flat, self.shape), axis=1).astype(np.int64).reshape(-1, 3)
+
+    def centres(self, which: str) -> np.ndarray:
+        """(n, 3) float64 m world centres of the ``which`` voxels."""
+        return self.origin + (self.ijk(which) + 0.5) * self.voxel_size
+
+
+def memory_voxels(stamp: int, step_index: int, origin: Any, voxel_size: float, shape: Sequence[int],
+                  occupied: Any, frontier: Any, frame_id: str = "world") -> Any:
+    """The validated ``MemoryVoxels`` message of a grid and its voxel sets.
+
+    Args:
+        stamp: int ns. origin: (3,) m, the grid's minimum corner in world. voxel_size: m.
+        shape: (nx, ny, nz). occupied, frontier: flat C-order voxel indices, ascending, disjoint.
+
+    Raises:
+        ProtocolError: as :func:`decode` (bad shape or size, indices out of the grid, unsorted,
+            repeated or in both sets, non-finite origin).
+    """
+    o = _as_float_vector("origin", origin, 3)
+    shape = tuple(int(n) for n in shape)
+    if len(shape) != 3 or min(shape) < 1 or max(shape) >= 2**32:
+        raise ProtocolError(f"{MEMORY_VOXELS}: shape = {list(shape)} must be 3 voxel counts 1..2^32-1")
+    index_lists = []
+    for name, values in (("occupied", occupied), ("frontier", frontier)):
+        flat = np.asarray(values).reshape(-1)
+        if flat.size and (flat.dtype.kind not in "iu" or flat.min() < 0 or flat.max() >= 2**32):
+            raise ProtocolError(f"{MEMORY_VOXELS}: {name} must be non-negative integer indices below 2^32")
+        index_lists.append(flat.astype(np.uint32))
+    msg = msg_class(MEMORY_VOXELS)(
+        header=header(stamp, frame_id), step_index=int(step_index),
+        origin=msg_class("geometry_msgs/msg/Point")(x=o[0], y=o[1], z=o[2]),
+        voxel_size=float(voxel_size), shape=np.asarray(shape, dtype=np.uint32),
+        occupied=index_lists[0], frontier=index_lists[1])
+    validate(MEMORY_VOXELS, msg)
+    return msg
+
+
+def memory_voxels_arrays(msg: Any) -> MemoryVoxels:
+    """The :class:`MemoryVoxels` of a validated ``MemoryVoxels`` message (copies)."""
+    return MemoryVoxels(
+        stamp_ns(msg), int(msg.step_index), np.array([msg.origin.x, msg.origin.y, msg.origin.z]),
+        float(msg.voxel_size), tuple(int(n) for n in msg.shape),
+        np.asarray(msg.occupied, dtype=np.int64), np.asarray(msg.frontier, dtype=np.int64))

@@ -81,8 +81,10 @@ ROLE_GRANTS: Mapping[str, Grant] = {
     # The only node that commands the arm; it serves the scan / status / reset queries.
     "runtime": Grant(
         publish=("joint_command", "status", "tcp_target", "policy_step", "safety_event", "cloud",
-                 "tf"),
-        subscribe=("joint_states", "arm_status", "depth", "camera_info", "estop", "contact"),
+                 "tf", "memory_voxels"),
+        # joint_command: it watches its own key for samples it did not send (foreign_command)
+        subscribe=("joint_states", "arm_status", "depth", "camera_info", "estop", "contact",
+                   "tooth_coverage", "joint_command"),
         serve=("scan_start", "scan_stop", "status_query", "reset"),
         call=("arm_recover",), alive=("runtime",), watch=True),
     # FR3 driver: publishes the arm state, follows joint_command, brakes on estop.
@@ -93,7 +95,7 @@ ROLE_GRANTS: Mapping[str, Grant] = {
     "scanner_driver": Grant(publish=("depth", "camera_info"), alive=("scanner_driver",)),
     # The MuJoCo twin stands in for both drivers and also reports contacts.
     "twin": Grant(
-        publish=("joint_states", "arm_status", "depth", "camera_info", "contact"),
+        publish=("joint_states", "arm_status", "depth", "camera_info", "contact", "tooth_coverage"),
         subscribe=("joint_command", "estop"), serve=("arm_recover",),
         alive=("twin", "arm_driver", "fr3_driver", "scanner_driver"), watch=True),
     # An authorised operator console (oralscan-ctl): scan control, reset, recover and e-stop.

@@ -9,8 +9,8 @@ drops the sample into a latest-value slot (:class:`~oralscan.drivers.bus.LatestS
 events into a bounded drop-oldest ring so a burst of hold → fault is not lost); one publisher
 thread wakes at ``rate_hz``, takes the newest value of each topic, validates it
 (:func:`oralscan.drivers.protocol.decode`) and logs it to the Foxglove WebSocket server; values
-that arrived in between are superseded (counted, never queued). The accumulated cloud and what is
-derived from it are rebuilt at most at ``cloud_rate_hz``. The server (``foxglove-sdk``) keeps at
+that arrived in between are superseded (counted, never queued). The accumulated cloud and the
+memory voxels are kept until a client watches them and sent at most at ``cloud_rate_hz``. The server (``foxglove-sdk``) keeps at
 most ``message_backlog`` messages per client and drops the oldest when a client lags. Nothing is
 decoded or built for a channel that no client subscribes to. The server binds to 127.0.0.1 unless
 ``host`` is configured (it has no authentication).
@@ -18,19 +18,27 @@ decoded or built for a channel that no client subscribes to. The server binds to
 Channels (the bus topics keep their recording names, so ``docs/foxglove_layout.json`` opens a live
 session and a recording alike):
 
-- the bus topics as they are, ros2msg schema + CDR, topic = key with a leading ``/``: the TF tree
-  ``/<ns>/tf`` (world → base → flange → scanner → tcp, base → tcp_target), the depth image
-  ``/<ns>/scanner/depth`` (sensor_msgs/Image 32FC1), ``camera_info``, ``runtime/status``,
-  ``runtime/tcp_target``, ``runtime/policy_step``, ``runtime/safety_event``, ``runtime/cloud``,
-  ``arm/joint_states``, ``arm/status``, ``twin/contact`` and the twin's per-tooth coverage
-  ``/<ns>/twin/coverage`` (``oralscan_msgs/msg/ToothCoverage``, see ``drivers/msg``);
+- the bus topics as they are (:data:`RAW_TOPICS`), ros2msg schema + CDR, topic = key with a
+  leading ``/``: the TF tree ``/<ns>/tf`` (world → base → flange → scanner → tcp, base →
+  tcp_target), the depth image ``/<ns>/scanner/depth`` (sensor_msgs/Image 32FC1),
+  ``camera_info``, ``runtime/status``, ``runtime/tcp_target``, ``runtime/policy_step``,
+  ``runtime/safety_event``, ``runtime/cloud``, ``runtime/memory_voxels`` (the memory's occupied
+  and frontier voxels, ``oralscan_msgs/msg/MemoryVoxels``), ``arm/joint_states``,
+  ``arm/status``, ``twin/contact`` and the twin's per-tooth coverage ``twin/coverage``
+  (``oralscan_msgs/msg/ToothCoverage``; both types in ``drivers/msg`` and
+  :mod:`oralscan.drivers.protocol`);
 - derived, under ``/<ns>/view/``: ``frustum`` (foxglove.SceneUpdate line list in the ``scanner``
   frame, from camera_info), ``cloud`` (foxglove.PointCloud with red/green/blue/alpha fields:
   coloured by per-tooth coverage while the twin publishes it, else by observation density, plus
-  float fields ``density`` and ``coverage``), ``voxels`` (foxglove.SceneUpdate cubes: the memory's
-  occupied voxels from the cloud and the rim "frontier", :mod:`oralscan.runtime.view_scene`),
+  float fields ``density`` and ``coverage``), ``voxels`` (foxglove.SceneUpdate cubes from the
+  newest ``MemoryVoxels``: ``occupied`` grey, ``frontier`` orange — unknown voxels with a free
+  6-neighbour, :func:`oralscan.runtime.view_scene.frontier_mask`; at most ``max_voxels`` cubes of
+  each kind, evenly subsampled beyond; nothing is drawn before the first MemoryVoxels arrives),
   ``status`` (JSON: state, termination, fault and the last safety event as text) and ``coverage``
   (JSON: per-tooth coverage as numbers that plot).
+
+The cloud and the voxel cubes are rebuilt at most ``cloud_rate_hz`` each; every other derived
+channel follows its bus topic at most ``rate_hz``.
 """
 
 from __future__ import annotations
@@ -41,7 +49,7 @@ import signal
 import sys
 import threading
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any, Callable
 
@@ -53,35 +61,22 @@ from foxglove.messages import (Color, CubePrimitive, LinePrimitive, LinePrimitiv
                                PackedElementField, PackedElementFieldNumericType, Point3,
                                PointCloud, Pose, Quaternion, SceneEntity, SceneUpdate, Timestamp,
                                Vector3)
-from rosbags.serde import SerdeError
-
 from oralscan.drivers import bus, protocol
 from oralscan.drivers.config import ConfigError, from_dict, load_toml, param, to_dict
-from oralscan.drivers.protocol import Keys, ProtocolError
+from oralscan.drivers.protocol import Keys, ProtocolError, ToothCoverage
 from oralscan.runtime.observation import DEPTH_MAX, DEPTH_MIN
 from oralscan.runtime.runtime_config import CONFIG_DIR, load_runtime_config
-from oralscan.runtime.view_scene import (colour_ramp, frustum_segments, nearest_tooth_coverage,
-                                         occupied_voxels, point_density, rim_voxels, voxel_centres)
+from oralscan.runtime.view_scene import (colour_ramp, evenly, frustum_segments, nearest_tooth_coverage,
+                                         point_density)
 from oralscan.runtime.workspace import WorkspaceConfig
 
-__all__ = ["LiveViewConfig", "LiveView", "ToothCoverage", "TOOTH_COVERAGE", "RAW_TOPICS",
-           "tooth_coverage_key", "encode_tooth_coverage", "decode_tooth_coverage", "view_topics",
-           "enum_names", "frustum_update", "cloud_message", "voxel_update", "open_bus", "main"]
-
-TOOTH_COVERAGE = "oralscan_msgs/msg/ToothCoverage"
-"""The twin evaluator's per-tooth coverage message (``drivers/msg/ToothCoverage.msg``)."""
-
-_TOOTH_COVERAGE_MAX_BYTES = 16 * 1024
-_FDI_MIN, _FDI_MAX = 11, 48
+__all__ = ["LiveViewConfig", "LiveView", "RAW_TOPICS", "view_topics", "enum_names", "frustum_update",
+           "cloud_message", "voxel_update", "open_bus", "main"]
 
 RAW_TOPICS: tuple[str, ...] = ("tf", "depth", "camera_info", "status", "tcp_target", "policy_step",
-                               "safety_event", "cloud", "joint_states", "arm_status", "contact")
+                               "safety_event", "cloud", "memory_voxels", "joint_states", "arm_status",
+                               "contact", "tooth_coverage")
 """``Keys`` attributes of the bus topics the view republishes unchanged."""
-
-
-def tooth_coverage_key(namespace: str) -> str:
-    """Bus key of the twin's per-tooth coverage: ``<ns>/twin/coverage``."""
-    return f"{Keys(namespace).namespace}/twin/coverage"
 
 
 def view_topics(namespace: str) -> dict[str, str]:
@@ -93,85 +88,6 @@ def enum_names(typename: str, prefix: str) -> dict[int, str]:
     """Value → name (without ``prefix``, lower case) of the ``prefix*`` constants of a .msg type."""
     return {value: name[len(prefix):].lower()
             for name, _, value in protocol.typestore().fielddefs[typename][0] if name.startswith(prefix)}
-
-
-# --------------------------------------------------------------------------------------------
-# The twin's per-tooth coverage
-# --------------------------------------------------------------------------------------------
-
-@dataclass(frozen=True)
-class ToothCoverage:
-    """A validated ``ToothCoverage``: ``tooth_ids`` (K,) FDI, ``coverage`` (K,) 0..1,
-    ``centroids`` (K, 3) m world; ``stamp_ns`` int ns; c̄ parts 0..1; ``tau_cov`` m."""
-
-    stamp_ns: int
-    step_index: int
-    tooth_ids: np.ndarray
-    coverage: np.ndarray
-    centroids: np.ndarray
-    c_teeth: float
-    c_adj_gum: float
-    avg_coverage: float
-    tau_cov: float
-
-
-def encode_tooth_coverage(tc: ToothCoverage) -> bytes:
-    """CDR bytes of a ``ToothCoverage`` (what the twin's evaluator publishes on
-    :func:`tooth_coverage_key` with encoding ``bus.encoding_for(TOOTH_COVERAGE)``), validated by
-    :func:`decode_tooth_coverage` before they are returned.
-
-    Raises:
-        ProtocolError: as :func:`decode_tooth_coverage`.
-    """
-    Point = protocol.msg_class("geometry_msgs/msg/Point")
-    try:
-        msg = protocol.msg_class(TOOTH_COVERAGE)(
-            header=protocol.header(tc.stamp_ns, "world"), step_index=int(tc.step_index),
-            tooth_ids=np.asarray(tc.tooth_ids, dtype=np.uint8),
-            coverage=np.asarray(tc.coverage, dtype=np.float32),
-            centroids=[Point(x=float(p[0]), y=float(p[1]), z=float(p[2]))
-                       for p in np.asarray(tc.centroids, dtype=np.float64).reshape(-1, 3)],
-            c_teeth=float(tc.c_teeth), c_adj_gum=float(tc.c_adj_gum), avg_coverage=float(tc.avg_coverage),
-            tau_cov=float(tc.tau_cov))
-        payload = bytes(protocol.typestore().serialize_cdr(msg, TOOTH_COVERAGE, little_endian=True))
-    except (SerdeError, ValueError, TypeError, OverflowError) as exc:
-        raise ProtocolError(f"{TOOTH_COVERAGE}: cannot serialize: {type(exc).__name__}: {exc}") from exc
-    decode_tooth_coverage(payload, TOOTH_COVERAGE)
-    return payload
-
-
-def decode_tooth_coverage(payload: bytes, schema: str | None = None) -> ToothCoverage:
-    """Parse and validate a CDR ``ToothCoverage`` (the type is not yet in ``protocol``'s list).
-
-    Raises:
-        ProtocolError: wrong schema, size, unparseable bytes, unequal array lengths, tooth ids
-            outside 11..48 or repeated, coverage outside 0..1, non-finite values.
-    """
-    name = TOOTH_COVERAGE
-    if schema is not None and schema != name:
-        raise ProtocolError(f"{name}: payload declares schema {schema!r}")
-    if not 4 <= len(payload) <= _TOOTH_COVERAGE_MAX_BYTES:
-        raise ProtocolError(f"{name}: payload of {len(payload)} bytes is outside 4..{_TOOTH_COVERAGE_MAX_BYTES}")
-    try:
-        msg = protocol.typestore().deserialize_cdr(bytes(payload), name)
-    except (SerdeError, ValueError, IndexError, TypeError, KeyError, UnicodeDecodeError) as exc:
-        raise ProtocolError(f"{name}: malformed CDR: {type(exc).__name__}: {exc}") from exc
-    ids = np.asarray(msg.tooth_ids, dtype=np.int64)
-    cov = np.asarray(msg.coverage, dtype=np.float64)
-    cen = np.array([[p.x, p.y, p.z] for p in msg.centroids], dtype=np.float64).reshape(-1, 3)
-    if not len(ids) == len(cov) == len(cen):
-        raise ProtocolError(f"{name}: {len(ids)} tooth ids, {len(cov)} coverage values and "
-                            f"{len(cen)} centroids must match")
-    if np.any((ids < _FDI_MIN) | (ids > _FDI_MAX)) or len(np.unique(ids)) != len(ids):
-        raise ProtocolError(f"{name}: tooth_ids {ids.tolist()} must be distinct FDI numbers {_FDI_MIN}..{_FDI_MAX}")
-    scalars = np.array([msg.c_teeth, msg.c_adj_gum, msg.avg_coverage], dtype=np.float64)
-    if not (np.all(np.isfinite(cov)) and np.all(np.isfinite(cen)) and np.all(np.isfinite(scalars))
-            and np.isfinite(msg.tau_cov)):
-        raise ProtocolError(f"{name}: holds non-finite values")
-    if np.any((cov < 0) | (cov > 1)) or np.any((scalars < 0) | (scalars > 1)):
-        raise ProtocolError(f"{name}: coverage values must lie in 0..1")
-    return ToothCoverage(protocol.stamp_ns(msg), int(msg.step_index), ids, cov, cen,
-                         float(msg.c_teeth), float(msg.c_adj_gum), float(msg.avg_coverage), float(msg.tau_cov))
 
 
 # --------------------------------------------------------------------------------------------
@@ -188,7 +104,7 @@ class LiveViewConfig:
     rate_hz: float = param(10.0, lo=0.2, hi=50.0, unit="Hz",
                            doc="most often each topic is republished; newer values supersede older ones")
     cloud_rate_hz: float = param(1.0, lo=0.05, hi=10.0, unit="Hz",
-                                 doc="most often the cloud and its voxels are rebuilt and sent")
+                                 doc="most often the view cloud, and apart from it the voxel cubes, are rebuilt and sent")
     message_backlog: int = param(64, lo=1, hi=4096,
                                  doc="messages held per client; the oldest is dropped when a client lags")
     frustum_near: float = param(DEPTH_MIN, lo=0.0, lo_open=True, hi=0.1, unit="m",
@@ -202,11 +118,11 @@ class LiveViewConfig:
     density_full: float = param(64.0, lo=1.0, hi=1e6,
                                 doc="cloud points per voxel drawn as full density (a flat 2 mm voxel holds 64 "
                                     "cells of 0.25 mm)")
-    dense_neighbours: int = param(6, lo=1, hi=26,
-                                  doc="an occupied voxel with fewer occupied 26-neighbours is drawn as frontier")
     max_cloud_points: int = param(300_000, lo=1000, hi=50_000_000,
                                   doc="the view cloud is subsampled evenly beyond this many points")
-    max_voxels: int = param(20_000, lo=100, hi=1_000_000, doc="most occupied voxels drawn as cubes")
+    max_voxels: int = param(10_000, lo=100, hi=1_000_000,
+                            doc="most cubes drawn per kind (occupied, frontier); beyond it every k-th voxel "
+                                "is drawn, k = ceil(count / max_voxels)")
 
     def __post_init__(self) -> None:
         if not self.frustum_near < self.frustum_far:
@@ -255,17 +171,17 @@ def cloud_message(stamp_ns: int, points: np.ndarray, rgba: np.ndarray, density: 
                       point_stride=_CLOUD_DTYPE.itemsize, fields=_CLOUD_FIELDS, data=table.tobytes())
 
 
-def voxel_update(stamp_ns: int, centres: np.ndarray, rim: np.ndarray, voxel_size: float,
+def voxel_update(stamp_ns: int, occupied: np.ndarray, frontier: np.ndarray, voxel_size: float,
                  frame_id: str = "world") -> SceneUpdate:
     """SceneUpdate of two entities of cubes: ``occupied`` (grey, translucent) and ``frontier``
-    (orange) voxels; ``centres`` (M, 3) m, ``rim`` (M,) bool."""
+    (orange) voxels at world centres ``occupied`` (n, 3) m and ``frontier`` (m, 3) m."""
     size = Vector3(x=0.9 * voxel_size, y=0.9 * voxel_size, z=0.9 * voxel_size)
     entities = []
-    for name, mask, colour in (("occupied", ~rim, Color(r=0.75, g=0.75, b=0.8, a=0.25)),
-                               ("frontier", rim, Color(r=1.0, g=0.55, b=0.0, a=0.85))):
+    for name, centres, colour in (("occupied", occupied, Color(r=0.75, g=0.75, b=0.8, a=0.35)),
+                                  ("frontier", frontier, Color(r=1.0, g=0.55, b=0.0, a=0.6))):
         cubes = [CubePrimitive(pose=Pose(position=Vector3(x=float(c[0]), y=float(c[1]), z=float(c[2])),
                                          orientation=_IDENTITY), size=size, color=colour)
-                 for c in centres[mask]]
+                 for c in np.asarray(centres, dtype=np.float64).reshape(-1, 3)]
         entities.append(SceneEntity(timestamp=_ts(stamp_ns), frame_id=frame_id, id=name, cubes=cubes))
     return SceneUpdate(entities=entities)
 
@@ -302,7 +218,7 @@ class LiveView:
         session: an open Zenoh session (closed by the caller).
         cfg: the server's settings.
         keys: the bus namespace.
-        workspace: the memory grid (for voxels and density), as the runtime's config has it.
+        workspace: the memory grid (for the cloud's observation density), as the runtime's config has it.
     """
 
     def __init__(self, session: zenoh.Session, cfg: LiveViewConfig, keys: Keys,
@@ -312,15 +228,12 @@ class LiveView:
         self._ctx = foxglove.Context()
         self._slots: dict[str, bus.LatestSlot[bus.Received]] = {
             name: bus.LatestSlot() for name in RAW_TOPICS if name != "safety_event"}
-        self._slots["tooth_coverage"] = bus.LatestSlot()
         self._events: bus.RingBuffer[bus.Received] = bus.RingBuffer(32)
         self._seen: dict[str, int] = {name: 0 for name in self._slots}
         self._raw: dict[str, foxglove.Channel] = {}
         for name in RAW_TOPICS:
             key = getattr(keys, name)
             self._raw[name] = self._cdr_channel(Keys.topic(key), keys.typename(key))
-        self._raw["tooth_coverage"] = self._cdr_channel(Keys.topic(tooth_coverage_key(keys.namespace)),
-                                                        TOOTH_COVERAGE)
         topics = view_topics(keys.namespace)
         self._frustum = SceneUpdateChannel(topics["frustum"], context=self._ctx)
         self._cloud = PointCloudChannel(topics["cloud"], context=self._ctx)
@@ -337,6 +250,8 @@ class LiveView:
         self._cloud_pending: bus.Received | None = None
         self._cloud_dirty = False
         self._next_cloud = 0.0
+        self._voxels_pending: bus.Received | None = None
+        self._next_voxels = 0.0
         self.published: dict[str, int] = {}
         self.superseded: dict[str, int] = {name: 0 for name in self._slots}
         self.rejected = 0
@@ -366,8 +281,6 @@ class LiveView:
             key = getattr(k, name)
             sink = self._events.put if name == "safety_event" else self._slots[name].put
             self._subs.append(bus.subscribe(self._session, key, k.typename(key), sink))
-        self._subs.append(bus.subscribe(self._session, tooth_coverage_key(k.namespace), TOOTH_COVERAGE,
-                                        self._slots["tooth_coverage"].put))
         self._thread.start()
         return self.port
 
@@ -407,7 +320,7 @@ class LiveView:
     def _forward(self, name: str, rec: bus.Received) -> Any | None:
         """Validate ``rec`` and log its bytes unchanged; the decoded message, or None if refused."""
         try:
-            msg = decode_tooth_coverage(rec.payload, rec.schema) if name == "tooth_coverage" else rec.decode()
+            msg = rec.decode()
         except ProtocolError:
             self.rejected += 1
             return None
@@ -420,9 +333,11 @@ class LiveView:
         now_s = time.monotonic() if now_s is None else now_s
         for name in self._slots:
             rec = self._take(name)
-            if rec is None or name == "cloud":
-                if rec is not None:
+            if rec is None or name in ("cloud", "memory_voxels"):
+                if rec is not None and name == "cloud":
                     self._cloud_pending, self._cloud_dirty = rec, True
+                elif rec is not None:
+                    self._voxels_pending = rec
                 continue
             if not (self._raw[name].has_sinks() or self._derived_sinks(name)):
                 continue
@@ -443,6 +358,11 @@ class LiveView:
             self._next_cloud = now_s + 1.0 / self.cfg.cloud_rate_hz
             self._cloud_dirty = False
             self._publish_cloud(self._cloud_pending)
+        if (self._voxels_pending is not None and now_s >= self._next_voxels
+                and (self._raw["memory_voxels"].has_sinks() or self._voxels.has_sinks())):
+            self._next_voxels = now_s + 1.0 / self.cfg.cloud_rate_hz
+            rec, self._voxels_pending = self._voxels_pending, None
+            self._publish_voxels(rec)
 
     def _derived_sinks(self, name: str) -> bool:
         channel = {"camera_info": self._frustum, "status": self._status, "tooth_coverage": self._coverage}.get(name)
@@ -460,8 +380,10 @@ class LiveView:
             self._last_status = msg
             self._publish_status(msg, recv_ns)
         elif name == "tooth_coverage":
-            self._tooth, self._tooth_recv_ns = msg, recv_ns
-            self._publish_coverage(msg, recv_ns)
+            tc = protocol.tooth_coverage_arrays(msg)
+            self._tooth, self._tooth_recv_ns = tc, recv_ns
+            if self._coverage.has_sinks():
+                self._publish_coverage(tc, recv_ns)
             self._cloud_dirty = self._cloud_pending is not None
 
     def _publish_status(self, st: Any, recv_ns: int) -> None:
@@ -491,10 +413,10 @@ class LiveView:
         }, log_time=recv_ns)
 
     def _cloud_watched(self) -> bool:
-        return self._raw["cloud"].has_sinks() or self._cloud.has_sinks() or self._voxels.has_sinks()
+        return self._raw["cloud"].has_sinks() or self._cloud.has_sinks()
 
     def _publish_cloud(self, rec: bus.Received | None) -> None:
-        """Forward the newest cloud (kept until a client watches) and what derives from it."""
+        """Forward the newest cloud (kept until a client watches) and the coloured view cloud."""
         if rec is None:
             return
         msg = self._forward("cloud", rec)
@@ -504,11 +426,18 @@ class LiveView:
         frame = msg.header.frame_id or "world"
         if self._cloud.has_sinks():
             self._cloud.log(self._view_cloud(stamp, points, frame, rec.recv_ns), log_time=rec.recv_ns)
-        if self._voxels.has_sinks():
-            occ = occupied_voxels(points, self.workspace)[:self.cfg.max_voxels]
-            rim = rim_voxels(occ, self.workspace.grid_shape, self.cfg.dense_neighbours)
-            self._voxels.log(voxel_update(stamp, voxel_centres(occ, self.workspace), rim,
-                                          self.workspace.voxel_size, frame), log_time=rec.recv_ns)
+
+    def _publish_voxels(self, rec: bus.Received) -> None:
+        """Forward the newest MemoryVoxels and draw its voxels as cubes, at most ``max_voxels``
+        of each kind (every k-th beyond)."""
+        msg = self._forward("memory_voxels", rec)
+        if msg is None or not self._voxels.has_sinks():
+            return
+        mv = protocol.memory_voxels_arrays(msg)
+        drawn = replace(mv, occupied=evenly(mv.occupied, self.cfg.max_voxels),
+                        frontier=evenly(mv.frontier, self.cfg.max_voxels))
+        self._voxels.log(voxel_update(mv.stamp_ns, drawn.centres("occupied"), drawn.centres("frontier"),
+                                      mv.voxel_size, msg.header.frame_id or "world"), log_time=rec.recv_ns)
 
     def _view_cloud(self, stamp: int, points: np.ndarray, frame: str, recv_ns: int) -> PointCloud:
         if len(points) > self.cfg.max_cloud_points:

@@ -37,13 +37,19 @@ the kinematic pose:
    wrong patch into the model that later frames would register to (at most ``max_skips`` frames
    in a row: a disagreement that persists is the model's, and the scan must go on).
 
+6. **anchor** (scan end, :meth:`PoseCorrector.anchor`): the accepted frames' kinematic and
+   registered poses give the model's placement in world by an AX = YB solve (the hand-eye
+   solver of :mod:`oralscan.calibration.handeye`), used only when constant offsets explain them
+   (``anchor_max_residual``); ``ScanSession.reconstruction`` applies it.
+
 Disabled (``enabled = false``, the default) :meth:`PoseCorrector.correct` returns the kinematic
 pose unchanged and costs nothing, so a runtime without the switch behaves exactly as before.
 
 Cost: the model is never processed whole. Each frame selects the model points inside its
 predicted bounding box (one vectorised comparison over the cloud), downsamples that crop and
 estimates normals there only, so the work per frame is bounded by the field of view, not by the
-size of the scan; no normal cache is needed (``benchmarks/bench_registration.py``).
+size of the scan; no normal cache is needed. While tracking (``warm_start``) ICP runs only its
+fine stage (``benchmarks/bench_registration.py``).
 """
 
 from __future__ import annotations
@@ -52,15 +58,18 @@ import math
 import time
 from collections import Counter
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
-import open3d as o3d
 
 from oralscan.drivers.config import ConfigError, param
 from oralscan.drivers.transforms import invert_pose, rotation_angle, so3_exp, so3_log
 from oralscan.runtime.observation import DEPTH_MAX, DEPTH_MIN, check_depth, check_intrinsics
 
-__all__ = ["RegistrationConfig", "RegistrationReport", "PoseCorrector", "depth_points",
+if TYPE_CHECKING:   # open3d is imported on first use: the runtime imports this module for its
+    import open3d as o3d  # config and session hook, and a scan without correction need not load it
+
+__all__ = ["RegistrationConfig", "RegistrationReport", "PoseCorrector", "AnchorEstimate", "depth_points",
            "REJECT_REASONS", "INCONSISTENT"]
 
 REJECT_REASONS = ("no_model", "few_points", "no_overlap", "low_fitness", "high_rmse", "degenerate",
@@ -82,7 +91,9 @@ class RegistrationConfig:
     min_model_points: int = param(2000, lo=10, hi=10_000_000,
                                   doc="model points needed in the frame's crop before registration starts")
     min_source_points: int = param(200, lo=10, hi=100_000, doc="frame points (after downsampling) needed")
-    source_voxel: float = param(0.0005, lo=1e-5, hi=0.005, unit="m", doc="frame downsampling voxel")
+    source_voxel: float = param(0.0005, lo=1e-5, hi=0.005, unit="m",
+                                doc="frame downsampling voxel (ICP's cost grows with the frame points; 0.7 mm "
+                                    "halves it but rejected more frames as high_rmse in the twin)")
     target_voxel: float = param(0.0005, lo=1e-5, hi=0.005, unit="m", doc="model-crop downsampling voxel")
     crop_margin: float = param(0.0015, lo=0.0, hi=0.05, unit="m",
                                doc="model crop = predicted frame bounding box grown by this")
@@ -92,6 +103,9 @@ class RegistrationConfig:
         (0.0015, 0.0005), lo=1e-5, hi=0.02, unit="m",
         doc="ICP correspondence distance per stage, coarse to fine (the last one scores fitness)")
     max_iterations: int = param(10, lo=1, hi=200, doc="ICP iterations per stage")
+    warm_start: bool = param(True, doc="while tracking (the last frame's ICP matched min_fitness within the step "
+                                       "bounds) run only the last ICP stage from the prediction; all stages when "
+                                       "that matches fewer than min_fitness")
     min_fitness: float = param(0.4, lo=0.0, hi=1.0, doc="accept: fraction of frame points matched at the last stage")
     max_inlier_rmse: float = param(0.00025, lo=1e-6, hi=0.01, unit="m",
                                    doc="accept: point-to-point RMSE of the matched points")
@@ -111,6 +125,15 @@ class RegistrationConfig:
                                              "(high_rmse, step_too_large, correction_too_large)")
     max_skips: int = param(5, lo=0, hi=1000,
                            doc="after this many consecutive skipped frames the next one is integrated anyway")
+    anchor: bool = param(False, doc="estimate the model's placement in world at scan end (AX = YB over the "
+                                    "accepted frames; ScanSession.reconstruction applies it)")
+    anchor_min_frames: int = param(20, lo=3, hi=100_000,
+                                   doc="re-anchoring needs at least this many accepted frames")
+    anchor_max_frames: int = param(40, lo=3, hi=100_000,
+                                   doc="re-anchoring solves over at most this many accepted frames (evenly spaced)")
+    anchor_max_residual: float = param(0.0001, lo=0.0, hi=0.01, unit="m",
+                                       doc="re-anchor only when constant (hand-eye, anchor) offsets explain the "
+                                           "registered poses to this RMS field-of-view displacement")
     depth_min: float = param(DEPTH_MIN, lo=0.0, hi=0.1, unit="m", doc="nearest depth used for registration")
     depth_max: float = param(DEPTH_MAX, lo=0.0, hi=0.1, unit="m", doc="farthest depth used for registration")
 
@@ -156,6 +179,28 @@ class RegistrationReport:
     n_source: int = 0
     n_target: int = 0
     elapsed_s: float = 0.0
+
+
+@dataclass(frozen=True)
+class AnchorEstimate:
+    """Where the model sits in world (:meth:`PoseCorrector.anchor`).
+
+    Attributes:
+        T_world_model: (4, 4) maps model points into world (apply it to the accumulated cloud).
+        T_camera_correction: (4, 4) the constant camera-side residual ``Z``:
+            ``T_world_camera_true ≈ T_world_camera_kin · Z``.
+        residual: m, RMS field-of-view displacement of ``K_i · Z`` vs ``P · M_i``.
+        n_frames: accepted frames the solve used.
+    """
+
+    T_world_model: np.ndarray
+    T_camera_correction: np.ndarray
+    residual: float
+    n_frames: int
+
+
+_FOV_PROBE = np.array([[x, y, 0.0115] for x in (-0.008, 0.0, 0.008) for y in (-0.0066, 0.0, 0.0066)])
+"""(9, 3) m, scanner frame: a 3 × 3 grid over the field of view at the mid working distance."""
 
 
 def depth_points(depth: np.ndarray, K: np.ndarray, depth_min: float = DEPTH_MIN,
@@ -210,41 +255,91 @@ def _first_per_cell(points: np.ndarray, cell: float) -> np.ndarray:
     return np.sort(np.unique(key, return_index=True)[1])
 
 
+def _smallest_eigenvectors(cov: np.ndarray) -> np.ndarray:
+    """(n, 3) unit eigenvectors of the smallest eigenvalue of the symmetric ``cov`` (n, 3, 3).
+
+    Closed form (a few times faster than ``np.linalg.eigh`` on many 3 × 3 matrices): the smallest
+    root of the characteristic cubic by the trigonometric method, then the longest cross product
+    of two rows of ``cov − λ I`` (its rows span the plane orthogonal to the eigenvector). A
+    matrix with a repeated smallest eigenvalue (no preferred direction) gets an arbitrary unit
+    vector of that eigenspace.
+    """
+    a00, a11, a22 = cov[:, 0, 0], cov[:, 1, 1], cov[:, 2, 2]
+    a01, a02, a12 = cov[:, 0, 1], cov[:, 0, 2], cov[:, 1, 2]
+    q = (a00 + a11 + a22) / 3.0
+    p1 = a01 * a01 + a02 * a02 + a12 * a12
+    p = np.sqrt(((a00 - q) ** 2 + (a11 - q) ** 2 + (a22 - q) ** 2 + 2.0 * p1) / 6.0)
+    ps = np.where(p > 0.0, p, 1.0)
+    b00, b11, b22 = (a00 - q) / ps, (a11 - q) / ps, (a22 - q) / ps
+    b01, b02, b12 = a01 / ps, a02 / ps, a12 / ps
+    det = b00 * (b11 * b22 - b12 * b12) - b01 * (b01 * b22 - b12 * b02) + b02 * (b01 * b12 - b11 * b02)
+    phi = np.arccos(np.clip(det / 2.0, -1.0, 1.0)) / 3.0
+    lam = q + 2.0 * p * np.cos(phi + 2.0 * np.pi / 3.0)
+    r0 = (a00 - lam, a01, a02)
+    r1 = (a01, a11 - lam, a12)
+    r2 = (a02, a12, a22 - lam)
+
+    def cross(u, w):
+        return np.stack([u[1] * w[2] - u[2] * w[1], u[2] * w[0] - u[0] * w[2], u[0] * w[1] - u[1] * w[0]], axis=1)
+
+    cand = np.stack([cross(r0, r1), cross(r0, r2), cross(r1, r2)], axis=1)     # (n, 3, 3)
+    norm2 = np.einsum("nij,nij->ni", cand, cand)
+    best = np.argmax(norm2, axis=1)
+    v = cand[np.arange(len(cov)), best]
+    length = np.sqrt(norm2[np.arange(len(cov)), best])
+    ok = length > 0.0
+    out = np.zeros_like(v)
+    out[:, 2] = 1.0
+    out[ok] = v[ok] / length[ok, None]
+    return out
+
+
 def _grid_normals(points: np.ndarray, cell: float) -> np.ndarray:
     """(n, 3) unit normals of ``points`` (n, 3) m: the least-variance direction of the points in
-    the 3 × 3 × 3 cells of ``cell`` m around each point's cell (per-cell moment sums, the 27
-    neighbours found by binary search in the sorted cell keys; one eigendecomposition per cell).
+    the 3 × 3 × 3 cells of ``cell`` m around each point's cell (per-cell moment sums; the 27
+    neighbours looked up in a dense index grid over the points' bounding box, gathered at once;
+    one closed-form eigenvector per cell).
 
     Pure numpy on purpose: open3d's normal estimation and voxel downsampling hold the GIL for
     their whole run, which would stall the control loop while the perception worker registers.
     """
     x = points - points.min(axis=0)
-    c = np.floor(x / cell).astype(np.int64) + 1              # >= 1: neighbours stay >= 0
-    key = (c[:, 0] << 42) | (c[:, 1] << 21) | c[:, 2]
-    cells, inv = np.unique(key, return_inverse=True)
+    c = np.floor(x / cell).astype(np.int64) + 1              # >= 1: a border of empty cells
+    shape = c.max(axis=0) + 2
+    stride = np.array([shape[1] * shape[2], shape[2], 1], dtype=np.int64)
+    flat = c @ stride
+    cells, inv = np.unique(flat, return_inverse=True)
+    m = len(cells)
+    index = np.full(int(np.prod(shape)), m, dtype=np.int64)  # m: an empty neighbour
+    index[cells] = np.arange(m)
+    offsets = np.array([dx * stride[0] + dy * stride[1] + dz for dx in (-1, 0, 1) for dy in (-1, 0, 1)
+                        for dz in (-1, 0, 1)], dtype=np.int64)
+    neighbours = index[cells[None, :] + offsets[:, None]]   # (27, m)
     cols = [np.ones(len(x))] + [x[:, i] for i in range(3)] + [x[:, i] * x[:, j] for i in range(3) for j in range(i, 3)]
-    own = np.stack([np.bincount(inv, weights=w, minlength=len(cells)) for w in cols])
-    total = np.zeros_like(own)
-    for dx in (-1, 0, 1):
-        for dy in (-1, 0, 1):
-            for dz in (-1, 0, 1):
-                nkey = cells + ((dx << 42) + (dy << 21) + dz)
-                k = np.minimum(np.searchsorted(cells, nkey), len(cells) - 1)
-                hit = cells[k] == nkey
-                total[:, hit] += own[:, k[hit]]
+    own = np.zeros((len(cols), m + 1))                        # column m: zeros
+    for r, w in enumerate(cols):
+        own[r, :m] = np.bincount(inv, weights=w, minlength=m)
+    total = np.take(own, neighbours[0], axis=1)              # (10, m)
+    for k in range(1, len(offsets)):
+        total += np.take(own, neighbours[k], axis=1)
     n = total[0]
     mean = total[1:4] / n
-    cov = np.empty((len(cells), 3, 3))
-    k = 4
+    cov = np.empty((m, 3, 3))
+    r = 4
     for i in range(3):
         for j in range(i, 3):
-            cov[:, i, j] = cov[:, j, i] = total[k] / n - mean[i] * mean[j]
-            k += 1
-    return np.linalg.eigh(cov)[1][:, :, 0][inv]
+            cov[:, i, j] = cov[:, j, i] = total[r] / n - mean[i] * mean[j]
+            r += 1
+    return _smallest_eigenvectors(cov)[inv]
 
 
-def _cloud(points: np.ndarray) -> o3d.geometry.PointCloud:
-    return o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.array(points, dtype=np.float64)))
+def _cloud(points: np.ndarray, normals: np.ndarray | None = None) -> o3d.geometry.PointCloud:
+    """open3d cloud of ``points`` (n, 3) m, with ``normals`` (n, 3) when given."""
+    import open3d as o3d
+    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.array(points, dtype=np.float64)))
+    if normals is not None:
+        cloud.normals = o3d.utility.Vector3dVector(normals)
+    return cloud
 
 
 class PoseCorrector:
@@ -258,6 +353,7 @@ class PoseCorrector:
     """
 
     def __init__(self, cfg: RegistrationConfig = RegistrationConfig()) -> None:
+        import open3d as o3d
         self.cfg = cfg
         self._estimation = o3d.pipelines.registration.TransformationEstimationPointToPlane()
         self._criteria = o3d.pipelines.registration.ICPConvergenceCriteria(
@@ -274,8 +370,12 @@ class PoseCorrector:
         """Frames whose registration passed every check."""
         self.updates = 0
         """Accepted frames that moved the offset (displacement ≥ ``min_update``)."""
+        self.pairs: list[tuple[np.ndarray, np.ndarray]] = []
+        """(T_world_camera_kin, T_model_camera ICP result), both (4, 4), of every accepted frame:
+        the data of :meth:`anchor`."""
         self.rejected.clear()
         self._skips = 0
+        self._tracking = False
         self.last_report: RegistrationReport | None = None
 
     def apply(self, T_world_camera_kin: np.ndarray) -> np.ndarray:
@@ -323,8 +423,41 @@ class PoseCorrector:
         self.last_report = report
         return T_out, report
 
+    def anchor(self) -> AnchorEstimate | None:
+        """The model's placement in world from the accepted frames, or None when they cannot tell.
+
+        Registration keeps frames consistent with the model but the model sits wherever the
+        first frames put it. With constant errors the registered poses ``M_i`` (model frame) and
+        the kinematic ones ``K_i`` relate as ``K_i · Z = P · M_i`` (``Z`` the camera-side
+        hand-eye residual, ``P = T_world_model``): an AX = YB problem, solved by the hand-eye
+        solver of :mod:`oralscan.calibration.handeye` over up to ``anchor_max_frames`` evenly
+        spaced accepted frames (Park–Martin, then ``P`` averaged over the frames). None when
+        ``anchor`` is off, fewer than ``anchor_min_frames`` were accepted, the rotations are too alike to separate
+        ``Z`` from ``P`` (``HandEyeDegenerateError``), or constant offsets do not explain the
+        poses (RMS field-of-view residual > ``anchor_max_residual``: drift, or time-varying
+        errors, where the first frames' placement is the better anchor).
+        """
+        from oralscan.calibration.handeye import HandEyeDegenerateError, estimate_T_base_phantom, solve_hand_eye
+
+        c = self.cfg
+        if not c.anchor or len(self.pairs) < c.anchor_min_frames:
+            return None
+        pick = np.unique(np.linspace(0, len(self.pairs) - 1, min(c.anchor_max_frames, len(self.pairs))).astype(int))
+        K = np.array([self.pairs[i][0] for i in pick])
+        M = np.array([self.pairs[i][1] for i in pick])
+        try:
+            Z = solve_hand_eye(K, M).X
+        except HandEyeDegenerateError:
+            return None
+        P = estimate_T_base_phantom(K, M, Z)
+        d = np.einsum("nij,jk->nik", K, Z) - np.einsum("ij,njk->nik", P, M)     # K Z − P M
+        disp = _FOV_PROBE @ np.swapaxes(d[:, :3, :3], 1, 2) + d[:, None, :3, 3]   # (n, 9, 3)
+        residual = float(np.sqrt(np.mean(np.einsum("nij,nij->ni", disp, disp))))
+        return AnchorEstimate(P, Z, residual, len(pick)) if residual <= c.anchor_max_residual else None
+
     def _reject(self, reason: str, T_pred: np.ndarray, t0: float, **info) -> tuple[np.ndarray, RegistrationReport]:
         self.rejected[reason] += 1
+        self._tracking = reason in ("high_rmse", "degenerate", "correction_too_large")
         ot, orot = self._offset_size()
         integrate = not (self.cfg.skip_inconsistent and reason in INCONSISTENT and self._skips < self.cfg.max_skips)
         self._skips = 0 if integrate else self._skips + 1
@@ -339,7 +472,7 @@ class PoseCorrector:
         c = self.cfg
         if len(model) < c.min_model_points:
             return self._reject("no_model", T_pred, t0)
-        source = _cloud(src[_first_per_cell(src, c.source_voxel)])
+        source = _cloud(src[_first_per_cell(src, c.source_voxel)] if len(src) else src)
         n_src = len(source.points)
         if n_src < c.min_source_points:
             return self._reject("few_points", T_pred, t0, n_source=n_src)
@@ -347,15 +480,16 @@ class PoseCorrector:
         if len(crop) < c.min_model_points:
             return self._reject("no_overlap", T_pred, t0, n_source=n_src, n_target=len(crop))
         crop = crop[_first_per_cell(crop, c.target_voxel)]
-        target = _cloud(crop)
-        target.normals = o3d.utility.Vector3dVector(_grid_normals(crop, c.normal_cell))
+        target = _cloud(crop, _grid_normals(crop, c.normal_cell))
         n_tgt = len(crop)
-        reg = o3d.pipelines.registration
-        T = T_pred
         result = None
-        for dist in c.max_correspondence:
-            result = reg.registration_icp(source, target, dist, T, self._estimation, self._criteria)
-            T = np.asarray(result.transformation)
+        if c.warm_start and self._tracking and len(c.max_correspondence) > 1:
+            result = self._icp(source, target, T_pred, c.max_correspondence[-1:])
+            if result.fitness < c.min_fitness:
+                result = None                                  # lost track: coarse to fine
+        if result is None:
+            result = self._icp(source, target, T_pred, c.max_correspondence)
+        T = np.asarray(result.transformation)
         info = dict(n_source=n_src, n_target=n_tgt, fitness=float(result.fitness),
                     inlier_rmse=float(result.inlier_rmse))
         if result.fitness < c.min_fitness:
@@ -380,12 +514,26 @@ class PoseCorrector:
             return self._reject("correction_too_large", T_pred, t0, **info)
         self.accepted += 1
         self._skips = 0
+        self._tracking = True                                 # the prediction was within reach
+        self.pairs.append((T_kin.copy(), _orthonormal(T)))
         if info["displacement"] >= c.min_update:
             self.T_corr = _orthonormal(self.T_corr @ _scaled(invert_pose(self.T_corr) @ measured, c.gain))
             self.updates += 1
         ot, orot = self._offset_size()
         return self.apply(T_kin), RegistrationReport("accepted", offset_translation=ot, offset_rotation=orot,
                                                      elapsed_s=time.perf_counter() - t0, **info)
+
+    def _icp(self, source: o3d.geometry.PointCloud, target: o3d.geometry.PointCloud, T: np.ndarray,
+             stages: tuple[float, ...]):
+        """open3d point-to-plane ICP from ``T`` (4, 4) over the correspondence distances
+        ``stages`` (m, coarse to fine); the last stage's result."""
+        import open3d as o3d
+        reg = o3d.pipelines.registration
+        result = None
+        for dist in stages:
+            result = reg.registration_icp(source, target, dist, T, self._estimation, self._criteria)
+            T = result.transformation
+        return result
 
     def _crop(self, model: np.ndarray, src: np.ndarray, T_pred: np.ndarray) -> np.ndarray:
         """(m, 3) float64 m: the model points inside the frame's box in the predicted scanner
@@ -397,9 +545,15 @@ class PoseCorrector:
                             for z in (lo_s[2], hi_s[2])])
         cw = corners @ T_pred[:3, :3].T + T_pred[:3, 3]
         lo_w, hi_w = cw.min(axis=0).astype(model.dtype), cw.max(axis=0).astype(model.dtype)
-        coarse = model[np.all((model >= lo_w) & (model <= hi_w), axis=1)].astype(np.float64)
+        inside = (model[:, 0] >= lo_w[0]) & (model[:, 0] <= hi_w[0])   # per column: np.all(axis=1) is slow
+        for i in (1, 2):
+            inside &= (model[:, i] >= lo_w[i]) & (model[:, i] <= hi_w[i])
+        coarse = model[inside].astype(np.float64)
         local = (coarse - T_pred[:3, 3]) @ T_pred[:3, :3]
-        return coarse[np.all((local >= lo_s) & (local <= hi_s), axis=1)]
+        inside = (local[:, 0] >= lo_s[0]) & (local[:, 0] <= hi_s[0])
+        for i in (1, 2):
+            inside &= (local[:, i] >= lo_s[i]) & (local[:, i] <= hi_s[i])
+        return coarse[inside]
 
     @staticmethod
     def _residual_and_constraint(source: o3d.geometry.PointCloud, target: o3d.geometry.PointCloud,

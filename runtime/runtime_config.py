@@ -6,7 +6,8 @@ Sections (each validated at load; an error names the dotted key and the allowed 
 poses · ``[perception]`` the 20 Hz worker · ``[policy]`` which policy file, onnxruntime threads ·
 ``[recording]`` where runs go, MCAP chunking, cloud period · ``[robot]`` base placement and the
 hand-eye calibration file · ``[workspace]`` ``[session]`` ``[gate]`` ``[history]`` the
-perception-policy core · ``[safety]`` every supervisor limit · ``[trajectory]`` ruckig shaping.
+perception-policy core · ``[safety]`` every supervisor limit · ``[trajectory]`` ruckig shaping ·
+``[registration]`` online pose correction (off by default; ``docs/registration.md``).
 
 The shipped defaults are ``runtime/configs/twin.toml`` (the twin) and ``runtime/configs/fr3.toml``
 (the real arm); both are complete, commented files.
@@ -24,6 +25,7 @@ from oralscan.drivers.config import ConfigError, load_toml, param
 from oralscan.runtime.pose_history import JointHistoryConfig
 from oralscan.runtime.policy import OnnxPolicyConfig
 from oralscan.runtime.recorder import RecorderConfig
+from oralscan.runtime.registration import RegistrationConfig
 from oralscan.runtime.safety import SafetyConfig, check_consistency
 from oralscan.runtime.session import GateConfig, SessionConfig
 from oralscan.runtime.trajectory import TrajectoryConfig
@@ -114,6 +116,10 @@ class RecordingConfig:
     mcap: RecorderConfig = param(default_factory=RecorderConfig, doc="MCAP chunking and flushing")
     cloud_every_steps: int = param(10, lo=1, hi=10_000,
                                    doc="publish and record the accumulated cloud every N decisions")
+    memory_voxels_rate_hz: float = param(
+        1.0, lo=0.0, hi=10.0, unit="Hz",
+        doc="most often the perception worker publishes and records the memory's occupied and "
+            "frontier voxels (MemoryVoxels), also at the scan's last step; 0 turns it off")
     status_rate_hz: float = param(10.0, lo=0.5, hi=100.0, unit="Hz", doc="status message rate")
     tf_every_ticks: int = param(5, lo=1, hi=1000, doc="record TF every N control ticks")
     reorder_window_s: float = param(
@@ -152,6 +158,8 @@ class RuntimeConfig:
     history: JointHistoryConfig = param(default_factory=JointHistoryConfig, doc="joint-state history")
     safety: SafetyConfig = param(default_factory=SafetyConfig, doc="safety supervisor")
     trajectory: TrajectoryConfig = param(default_factory=TrajectoryConfig, doc="joint trajectory shaping")
+    registration: RegistrationConfig = param(default_factory=RegistrationConfig,
+                                             doc="online pose correction (registration to the growing model)")
 
     def __post_init__(self) -> None:
         if abs(self.trajectory.dt * self.control.rate_hz - 1.0) > 1e-9:

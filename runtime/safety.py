@@ -225,6 +225,10 @@ def load_safety_config(path: str | Path = DEFAULT_CONFIG_PATH, section: str = "s
     return load_toml(SafetyConfig, path, section=section)
 
 
+FOLLOWER_MARGIN_BUFFER = 0.005
+"""rad: the follower's joint margin must exceed the supervisor's by at least this much."""
+
+
 def check_consistency(cfg: SafetyConfig, workspace: WorkspaceConfig | None = None,
                       follower_limits: ScaledLimits | None = None) -> None:
     """Refuse settings of the control loop that the supervisor would reject at run time.
@@ -247,9 +251,12 @@ def check_consistency(cfg: SafetyConfig, workspace: WorkspaceConfig | None = Non
         if workspace.d_out > cfg.workspace.d_out:
             raise ConfigError(f"workspace d_out = {workspace.d_out} m exceeds "
                               f"safety.workspace.d_out = {cfg.workspace.d_out} m")
-    if follower_limits is not None and follower_limits.position_margin < cfg.joint.position_margin:
-        raise ConfigError(f"limits.position_margin = {follower_limits.position_margin} rad is smaller "
-                          f"than safety.joint.position_margin = {cfg.joint.position_margin} rad")
+    need = cfg.joint.position_margin + FOLLOWER_MARGIN_BUFFER
+    if follower_limits is not None and follower_limits.position_margin < need - 1e-12:
+        raise ConfigError(f"trajectory.position_margin = {follower_limits.position_margin} rad must be at "
+                          f"least safety.joint.position_margin + {FOLLOWER_MARGIN_BUFFER} = {need:.3f} rad "
+                          "(a target clamped exactly at the supervisor's margin is refused on the "
+                          "follower's smallest overshoot, and the arm stalls there)")
 
 
 # ----------------------------------------------------------------------------- value types
@@ -275,6 +282,7 @@ class Rule(str, enum.Enum):
     DEPTH_STALE = "depth_stale"
     LIVELINESS_LOST = "liveliness_lost"
     CONTACT = "contact"
+    FOREIGN_COMMAND = "foreign_command"
     ESTOP = "estop"
     EXTERNAL_FAULT = "external_fault"
     ACTION_NONFINITE = "action_nonfinite"
@@ -370,7 +378,9 @@ class TickInputs:
     now_ns: this tick's time. joint_state_stamp_ns / depth_stamp_ns: when the latest joint
     state / depth frame arrived, None if never. q_meas, dq_meas: (7,) latest measured state.
     alive: liveliness per driver name. contact: the twin reports scanner–jaw contact.
-    estop: an e-stop message arrived. proposed: the follower's sample, None for "stand still".
+    estop: an e-stop message arrived. foreign_command: what the arm driver reported this tick
+    about another ``joint_command`` publisher (it follows one, or refused its commands), None if
+    nothing. proposed: the follower's sample, None for "stand still".
     """
 
     now_ns: int
@@ -381,6 +391,7 @@ class TickInputs:
     alive: Mapping[str, bool] = field(default_factory=dict)
     contact: bool = False
     estop: bool = False
+    foreign_command: str | None = None
     proposed: ProposedCommand | None = None
 
 
@@ -795,6 +806,8 @@ class Supervisor:
             active[Rule.ESTOP] = (Reaction.BRAKE, "e-stop message received")
         if inputs.contact:
             active[Rule.CONTACT] = (Reaction.FAULT, "scanner-jaw contact reported")
+        if inputs.foreign_command:
+            active[Rule.FOREIGN_COMMAND] = (Reaction.FAULT, str(inputs.foreign_command))
         alive = inputs.alive if isinstance(inputs.alive, Mapping) else {}
         for name in st.required_drivers:
             flag = alive.get(name)

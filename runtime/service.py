@@ -49,6 +49,7 @@ from oralscan.runtime.observation import DepthFrame
 from oralscan.runtime.policy import Policy
 from oralscan.runtime.pose_history import JointStateHistory, StampError
 from oralscan.runtime.recorder import Recorder
+from oralscan.runtime.registration import PoseCorrector
 from oralscan.runtime.runtime_config import RuntimeConfig, pose_matrix_from_config
 from oralscan.runtime.safety import (ProposedCommand, Reaction, ResetRefused, Rule, SafetyEvent,
                                      Supervisor, TcpSafetyConfig, TickInputs, WorkspaceFrame)
@@ -56,6 +57,7 @@ from oralscan.runtime.session import DecisionGate, ScanSession
 from oralscan.runtime.state_machine import IllegalTransition, ScanState
 from oralscan.runtime.ticker import Ticker, percentile_summary, set_realtime_priority
 from oralscan.runtime.trajectory import TrajectoryGenerator
+from oralscan.runtime.view_scene import memory_voxel_indices
 from oralscan.runtime.workspace import WorkspaceConfig
 
 __all__ = ["RuntimeService", "RunSummary", "JOINT_RING_CAPACITY"]
@@ -75,8 +77,12 @@ _RULE_CODES = {
     Rule.TARGET_D_OUT: 5, Rule.JOINT_STATE_STALE: 6, Rule.JOINT_STATE_LOST: 6,
     Rule.JOINT_STATE_INVALID: 6, Rule.DEPTH_STALE: 7, Rule.LIVELINESS_LOST: 8,
     Rule.ACTION_NONFINITE: 9, Rule.ACTION_RANGE: 9, Rule.TARGET_INVALID: 9, Rule.CONTACT: 10,
-    Rule.ESTOP: 11, Rule.EXTERNAL_FAULT: 12,
+    Rule.ESTOP: 11, Rule.EXTERNAL_FAULT: 12, Rule.FOREIGN_COMMAND: 14,
 }
+_COMMANDER_SETTLE_NS = 200_000_000
+"""An ArmStatus stamped this long after the runtime's first command must name it as commander."""
+_FOREIGN_HOLD_NS = 1_000_000_000
+"""A report of another joint_command publisher stays present this long (reset is refused)."""
 
 
 class _EventSetter:
@@ -230,7 +236,8 @@ class RuntimeService:
                                      tcp_position=lambda q: kinematics.fk(q, "tcp")[:3, 3])
         self.setpoint = _LeashedSetpoint(kinematics, cfg.safety.tcp, self.dt,
                                          cfg.control.ik_damping, cfg.control.ik_max_step)
-        self.session = ScanSession(policy, kinematics, cfg.session, self.T_world_base)
+        corrector = PoseCorrector(cfg.registration) if cfg.registration.enabled else None
+        self.session = ScanSession(policy, kinematics, cfg.session, self.T_world_base, corrector)
         self.gate = DecisionGate(cfg.gate)
         self.history = JointStateHistory(cfg.history)
         self.workspace: WorkspaceConfig = cfg.workspace
@@ -249,12 +256,14 @@ class RuntimeService:
         self._info_latest: bus.LatestSlot[bus.Received] = bus.LatestSlot()
         self._estop_latest: bus.LatestSlot[bus.Received] = bus.LatestSlot()
         self._contact_latest: bus.LatestSlot[bus.Received] = bus.LatestSlot()
+        self._arm_latest: bus.LatestSlot[bus.Received] = bus.LatestSlot()
+        self._stranger_latest: bus.LatestSlot[bus.Received] = bus.LatestSlot()  # joint_command not ours
         self._record_ring: bus.RingBuffer[tuple] = bus.RingBuffer(16384)
         # worker → control loop
         self._target_slot: bus.LatestSlot[np.ndarray] = bus.LatestSlot()
 
         # control-loop state
-        self._seen = {"depth": 0, "estop": 0, "contact": 0}
+        self._seen = {"depth": 0, "estop": 0, "contact": 0, "arm": 0, "stranger": 0}
         self._joint_stamp: int | None = None          # stamp of the state in _q_meas (ns)
         self._depth_valid_recv_ns: int | None = None  # receive time of the newest decodable frame
         self._q_meas: np.ndarray | None = None
@@ -262,6 +271,10 @@ class RuntimeService:
         self._joint_recv_ns: int | None = None
         self._estop = False
         self._contact = False
+        self._foreign: str | None = None       # the last report of another joint_command publisher
+        self._foreign_until_ns = 0             # ... which stays an input until then (ns)
+        self._arm_foreign_seen: int | None = None  # the driver's commands_foreign when first seen
+        self._first_command_ns: int | None = None
         self._T_goal: np.ndarray | None = None        # where the setpoint is heading, base
         self._waypoints: deque[_Waypoint] = deque()
         self._waypoint_since: int = 0
@@ -286,6 +299,7 @@ class RuntimeService:
         self._perception_s: deque[float] = deque(maxlen=100_000)
         self._depth_seen = 0
         self._worker_enabled = threading.Event()
+        self._next_voxels_ns = 0                      # earliest stamp of the next MemoryVoxels
 
         self._recorder: Recorder | None = None
         self._late_records = 0
@@ -319,15 +333,22 @@ class RuntimeService:
             bus.subscribe(z, k.camera_info, protocol.CAMERA_INFO, self._sink(self._info_latest)),
             bus.subscribe(z, k.estop, protocol.ESTOP, self._sink(self._estop_latest)),
             bus.subscribe(z, k.contact, protocol.CONTACT_EVENT, self._sink(self._contact_latest)),
-            bus.subscribe(z, k.arm_status, protocol.ARM_STATUS, self._sink()),
+            bus.subscribe(z, k.arm_status, protocol.ARM_STATUS, self._sink(self._arm_latest)),
+            bus.subscribe(z, k.tooth_coverage, protocol.TOOTH_COVERAGE, self._sink()),  # twin: recorded only
         ]
         for name, key, typename in (
                 ("command", k.joint_command, protocol.JOINT_STATE), ("status", k.status, protocol.RUNTIME_STATUS),
                 ("target", k.tcp_target, protocol.POSE_STAMPED), ("step", k.policy_step, protocol.POLICY_STEP),
                 ("safety", k.safety_event, protocol.SAFETY_EVENT), ("cloud", k.cloud, protocol.POINT_CLOUD2),
-                ("tf", k.tf, protocol.TF_MESSAGE)):
+                ("tf", k.tf, protocol.TF_MESSAGE), ("voxels", k.memory_voxels, protocol.MEMORY_VOXELS)):
             self._pubs[name] = bus.Publisher(z, key, typename, priority=zenoh.Priority.REAL_TIME
                                              if name == "command" else zenoh.Priority.DATA)
+        own = self._pubs["command"].source_id
+
+        def on_command(r: bus.Received) -> None:  # every sample on our own output key
+            if r.source != own:
+                self._stranger_latest.put(r)
+        self._subs.append(bus.subscribe(z, k.joint_command, protocol.JOINT_STATE, on_command))
         self._watcher = bus.LivelinessWatcher(z, k)
         self._alive_token = bus.declare_alive(z, k, "runtime")
         for key, handler in ((k.scan_start, self._q_start), (k.scan_stop, self._q_stop),
@@ -527,6 +548,40 @@ class RuntimeService:
                 self._contact = True
             except ProtocolError:
                 self._rejected += 1
+        got = self._stranger_latest.get_newer(self._seen["stranger"])
+        if got is not None:
+            self._seen["stranger"], rec = got
+            self._foreign = (f"joint_command from {rec.source or 'a publisher without source info'} "
+                             "on this runtime's key: another publisher commands the arm")
+            self._foreign_until_ns = rec.recv_ns + _FOREIGN_HOLD_NS
+        got = self._arm_latest.get_newer(self._seen["arm"])
+        if got is not None:
+            self._seen["arm"], rec = got
+            try:
+                foreign = self._foreign_command(rec.decode())
+            except ProtocolError:
+                self._rejected += 1
+            else:
+                if foreign is not None:
+                    self._foreign, self._foreign_until_ns = foreign, rec.recv_ns + _FOREIGN_HOLD_NS
+
+    def _foreign_command(self, status: Any) -> str | None:
+        """What an ``ArmStatus`` says about another ``joint_command`` publisher: the driver
+        refused commands from one since this runtime first heard from it, or (once this
+        runtime's commands have had time to arrive) it follows someone else. None if neither."""
+        foreign = int(status.commands_foreign)
+        if self._arm_foreign_seen is None:
+            self._arm_foreign_seen = foreign  # refusals from before this runtime are not news
+        if foreign > self._arm_foreign_seen:
+            n, self._arm_foreign_seen = foreign - self._arm_foreign_seen, foreign
+            return (f"the arm driver refused {n} joint_command sample(s) from another publisher "
+                    f"(it follows {status.commander or 'nobody'})")
+        own = self._pubs["command"].source_id
+        settled = self._first_command_ns is not None and \
+            protocol.stamp_ns(status.header) > self._first_command_ns + _COMMANDER_SETTLE_NS
+        if settled and status.commander and status.commander != own:
+            return f"the arm driver follows joint_command from {status.commander}, not this runtime ({own})"
+        return None
 
     def _reached(self, wp: _Waypoint) -> bool:
         at_rest = self.trajectory.follower.at_rest(1e-4)
@@ -605,7 +660,8 @@ class RuntimeService:
             now_ns=now, joint_state_stamp_ns=self._joint_recv_ns, q_meas=self._q_meas,
             dq_meas=self._dq_meas,
             depth_stamp_ns=self._last_depth_recv_ns(),
-            alive=alive, contact=self._contact, estop=self._estop, proposed=proposed))
+            alive=alive, contact=self._contact, estop=self._estop,
+            foreign_command=self._foreign if now < self._foreign_until_ns else None, proposed=proposed))
         self._contact = False
         cmd = decision.command
         if cmd is not None:
@@ -616,6 +672,8 @@ class RuntimeService:
                 self.setpoint.reset()
             self._publish("command", protocol.joint_state(now, cmd.q, cmd.dq), now)
             self._commands_sent += 1
+            if self._first_command_ns is None:
+                self._first_command_ns = now
         for ev in decision.events:
             self._event(ev)
         if self.supervisor.scan.state is ScanState.FAULT:
@@ -785,6 +843,7 @@ class RuntimeService:
         self._publish_step(record, rejected, now)
         if record.step % self.cfg.recording.cloud_every_steps == 0:
             self._publish_cloud(now)
+        self._publish_voxels(record, now)
         if record.termination is not None:
             self._loop.call_soon_threadsafe(self._on_terminated, record.termination)
 
@@ -811,6 +870,18 @@ class RuntimeService:
             return
         cloud = np.asarray(memory.cloud(), dtype=np.float32)
         self._publish("cloud", protocol.pointcloud2(now, cloud, "world"), now)
+
+    def _publish_voxels(self, record: Any, now: int) -> None:
+        """Worker: the memory's occupied and frontier voxels (MemoryVoxels), at most
+        ``recording.memory_voxels_rate_hz`` and at the scan's last step."""
+        rate, memory = self.cfg.recording.memory_voxels_rate_hz, self.session.memory
+        if rate <= 0 or memory is None or (now < self._next_voxels_ns and record.termination is None):
+            return
+        self._next_voxels_ns = now + int(1e9 / rate)
+        occupied, frontier = memory_voxel_indices(memory.states())
+        ws = memory.workspace
+        self._publish("voxels", protocol.memory_voxels(record.frame_stamp_ns, record.step, ws.grid_origin,
+                                                       ws.voxel_size, memory.shape, occupied, frontier), now)
 
     # ------------------------------------------------------------------ recorder thread
     def _record_loop(self) -> None:

@@ -9,15 +9,20 @@ all drive the same object. One :meth:`ScanSession.step`:
    the hand-eye); a stamp the history cannot bracket is **dropped**: counted in
    :attr:`ScanSession.drops` by reason (stale, future, gap, empty; ``out_of_order`` for a frame
    not newer than the last one used), ``None`` returned, nothing changed;
-3. integrates the frame into the tri-state memory;
-4. builds the proprioception from the *newest* joint state (the robot's state at decision time;
+3. with a :class:`~oralscan.runtime.registration.PoseCorrector` (optional), registers the frame
+   to the accumulated model: the corrected pose replaces the kinematic one for the memory update
+   and the recorded capture pose; a frame the corrector says not to integrate is dropped (reason
+   ``registration``; the corrector's state still advanced). Proprioception, the TCP and the
+   targets stay kinematic;
+4. integrates the frame into the tri-state memory;
+5. builds the proprioception from the *newest* joint state (the robot's state at decision time;
    in lockstep it equals the capture state);
-5. runs the policy; the raw action is clipped to ±``action_clip``, scaled by (0.01 m ×3,
+6. runs the policy; the raw action is clipped to ±``action_clip``, scaled by (0.01 m ×3,
    0.04 rad ×3) and composed in the TCP frame onto the current TCP pose:
    ``T_world_target = T_world_tcp · [Exp(ω) | v]`` (rotation about the scanpoint);
    a non-finite or wrongly shaped action holds the current pose (counted, recorded);
-6. clamps the target position to the workspace box, then to ``d_out`` from the dental centre;
-7. decides termination, in this order: ``success`` (a success callback, e.g. the twin's
+7. clamps the target position to the workspace box, then to ``d_out`` from the dental centre;
+8. decides termination, in this order: ``success`` (a success callback, e.g. the twin's
    coverage tracker, returned True), ``far``, ``horizon`` (``horizon`` decisions taken).
 
 "Far" without ground truth: the distance from the current TCP (scanpoint) to the nearest
@@ -48,6 +53,7 @@ from oralscan.runtime.observation import (OBS_SPEC, DepthFrame, build_proprio, c
 from oralscan.runtime.policy import Policy
 from oralscan.runtime.pose_history import (CapturePoseResolver, DropCounter, ForwardKinematics,
                                            JointStateHistory)
+from oralscan.runtime.registration import AnchorEstimate, PoseCorrector, RegistrationReport, depth_points
 from oralscan.runtime.workspace import WorkspaceConfig, clamp_to_workspace
 
 __all__ = ["GateConfig", "GateState", "DecisionGate", "SessionConfig", "SessionError", "StepRecord",
@@ -153,7 +159,11 @@ SuccessFn = Callable[[TriStateMemory], bool]
 
 @dataclass(frozen=True)
 class StepRecord:
-    """Everything one decision saw and decided (poses (4, 4) in world, m)."""
+    """Everything one decision saw and decided (poses (4, 4) in world, m).
+
+    ``T_world_scanner_capture`` is the pose the frame was integrated with (the corrected one when
+    a corrector ran), ``T_world_scanner_kinematic`` the joint-history FK pose, ``registration``
+    the corrector's report (None without a corrector)."""
 
     step: int
     frame_stamp_ns: int
@@ -179,6 +189,8 @@ class StepRecord:
     termination: str | None
     perception_s: float
     policy_s: float
+    T_world_scanner_kinematic: np.ndarray
+    registration: RegistrationReport | None
 
 
 def so3_exp(w: np.ndarray) -> np.ndarray:
@@ -200,11 +212,14 @@ class ScanSession:
             loop must use the same model, so a target means the same pose to both.
         cfg: session settings.
         T_world_base: (4, 4) robot base in world.
+        corrector: online pose correction (registration to the accumulated model), or None to
+            integrate the kinematic pose; it is reset with the session.
     """
 
     def __init__(self, policy: Policy, kinematics: ForwardKinematics, cfg: SessionConfig = SessionConfig(),
-                 T_world_base: np.ndarray = np.eye(4)) -> None:
+                 T_world_base: np.ndarray = np.eye(4), corrector: PoseCorrector | None = None) -> None:
         self.policy = policy
+        self.corrector = corrector
         self.kinematics = kinematics
         self.cfg = cfg
         self._resolver = CapturePoseResolver(kinematics, T_world_base)
@@ -240,6 +255,8 @@ class ScanSession:
         self.drops.clear()
         self.invalid_actions = 0
         self.policy.reset()
+        if self.corrector is not None:
+            self.corrector.reset()
         self._reset_counters()
 
     @property
@@ -251,6 +268,25 @@ class ScanSession:
     def done(self) -> bool:
         """True once a termination was decided."""
         return self.termination is not None
+
+    def reconstruction(self) -> tuple[np.ndarray, AnchorEstimate | None]:
+        """The scan's cloud in world, for the end of a scan.
+
+        Returns:
+            ((N, 3) float32 m, the anchor applied): the memory's accumulated cloud mapped by the
+            corrector's :meth:`~oralscan.runtime.registration.PoseCorrector.anchor` estimate
+            (removes the rigid offset constant pose errors leave in a registered scan), or the
+            cloud as is (anchor None) without a corrector or when the accepted frames cannot
+            tell where the model sits. The memory itself is not changed.
+        """
+        if self.memory is None:
+            raise SessionError("ScanSession.reconstruction before reset(workspace)")
+        cloud = self.memory.cloud()
+        est = None if self.corrector is None or not self.corrector.cfg.enabled else self.corrector.anchor()
+        if est is None:
+            return np.array(cloud, dtype=np.float32), None
+        P = est.T_world_model
+        return (np.asarray(cloud, dtype=np.float64) @ P[:3, :3].T + P[:3, 3]).astype(np.float32), est
 
     def tcp_pose(self, q: np.ndarray) -> np.ndarray:
         """(4, 4) T_world_tcp at joints ``q`` (7,) rad."""
@@ -279,11 +315,20 @@ class ScanSession:
         if self.last_record is not None and int(frame.stamp_ns) <= self.last_record.frame_stamp_ns:
             self.drops.count("out_of_order")
             return None
+        T_kin = captured.T_world_scanner
+        T_cam, reg = T_kin, None
+        if self.corrector is not None and self.corrector.cfg.enabled:
+            c = self.corrector.cfg
+            T_cam, reg = self.corrector.correct(depth_points(depth, K, c.depth_min, c.depth_max), T_kin,
+                                                self.memory.cloud())
+            if not reg.integrate:
+                self.drops.count("registration")
+                return None
         now = history.latest()  # exists: the capture stamp was bracketed
         ws = self.workspace
         T_tcp = self.tcp_pose(now.q)
         proprio = build_proprio(now.q, now.dq, T_tcp, ws.centre_array)
-        stats = self.memory.update(depth, K, captured.T_world_scanner)
+        stats = self.memory.update(depth, K, T_cam)
         t1 = time.perf_counter()
         raw = np.asarray(self.policy.act(self.memory.onehot(), proprio), dtype=np.float64)
         t2 = time.perf_counter()
@@ -314,11 +359,12 @@ class ScanSession:
         self.target = T_target
         record = StepRecord(
             step=self._steps - 1, frame_stamp_ns=int(frame.stamp_ns), state_stamp_ns=now.stamp_ns,
-            q=now.q, dq=now.dq, T_world_scanner_capture=captured.T_world_scanner, T_world_tcp=T_tcp,
+            q=now.q, dq=now.dq, T_world_scanner_capture=T_cam, T_world_tcp=T_tcp,
             proprio=proprio, action_raw=raw, action_valid=valid, action_scaled=scaled,
             T_target_unclamped=T_unclamped, T_target=T_target, clamped_by_box=by_box,
             clamped_by_ball=by_ball, memory=stats, n_occupied=self.memory.n_occupied,
             n_free=self.memory.n_free, nearest_occupied=nearest, far_count=self._far_count,
-            success=success, termination=self.termination, perception_s=t1 - t0, policy_s=t2 - t1)
+            success=success, termination=self.termination, perception_s=t1 - t0, policy_s=t2 - t1,
+            T_world_scanner_kinematic=T_kin, registration=reg)
         self.last_record = record
         return record

@@ -27,8 +27,9 @@ class TrajectoryConfig:
     dynamics_factor: float = param(0.5, lo=0.0, lo_open=True, hi=1.0,
                                    doc="fraction of FR3 velocity/acceleration/jerk limits the runtime "
                                        "commands (the streamer runs at up to 1.0, so it can follow)")
-    position_margin: float = param(0.05, lo=0.0, hi=0.5, unit="rad",
-                                   doc="joint targets stay this far inside the FR3 position limits")
+    position_margin: float = param(0.06, lo=0.0, hi=0.5, unit="rad",
+                                   doc="joint targets stay this far inside the FR3 position limits "
+                                       "(>= the supervisor's margin + 5 mrad)")
     dt: float = param(0.01, lo=0.0001, hi=0.1, unit="s", doc="control cycle (100 Hz)")
 
     @property

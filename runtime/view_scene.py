@@ -1,20 +1,21 @@
 """Geometry of the operator view (``oralscan-view``): frustum, voxels, cloud colours — numpy only.
 
 The live view (:mod:`oralscan.runtime.live_view`) turns bus messages into Foxglove scene content
-with these functions; none of them touches the bus or the WebSocket, so each is tested alone.
+with these functions; none of them touches the bus or the WebSocket, so each is tested alone. The
+runtime's perception worker uses :func:`memory_voxel_indices` for its ``MemoryVoxels`` message.
 
 - :func:`frustum_segments`: the scanner's viewing frustum between the near and far working
   distances, as line segments in the ``scanner`` optical frame (z along the view, x right, y down).
-- :func:`voxel_indices` / :func:`occupied_voxels`: the memory's *occupied* voxels, derived from
-  the accumulated cloud. This is exact: the memory marks a voxel occupied when a point falls in it
-  and the cloud keeps the first point of every 0.25 mm cell, so the occupied set of the kept
-  cloud equals the memory's (``runtime/memory.py``).
-- :func:`rim_voxels`: the cloud-only *frontier*: occupied voxels with fewer than
-  ``dense_neighbours`` occupied 26-neighbours — the rim of the scanned surface, where occupied
-  meets unknown along the surface (the paper: "the boundary between occupied and unknown regions
-  encodes the unexplored frontiers"). It is the low-density term of the surface-frontier seeds
-  (``policy_models/baselines/nbv_frontier.py``); the free-space part needs the memory's free
-  channel, which is not on the bus.
+- :func:`frontier_mask` / :func:`memory_voxel_indices`: the memory's *occupied* and *frontier*
+  voxels from its voxel states (``TriStateMemory.states()``). The paper says "the boundary between
+  occupied and unknown regions implicitly encodes the unexplored frontiers" and
+  ``runtime/memory.py`` defines no frontier set of its own, so the frontier here is the boundary
+  of the explored free space: **unknown voxels with a free 6-neighbour** — space next to what the
+  scanner has seen through that no line of sight has reached yet (the same set as the
+  volumetric NBV baseline's ``observable_unknown``). Unknown voxels that border only occupied
+  ones (inside the teeth, behind every scanned surface) never become known, so they are not
+  frontier.
+- :func:`evenly`: an even subsample of a voxel list, to cap the cubes the view draws.
 - :func:`point_density`: per cloud point, how many cloud points share its voxel (observation
   density: a voxel seen from more directions and distances fills more of its 0.25 mm cells).
 - :func:`nearest_tooth_coverage`: per cloud point, the coverage of the nearest tooth centroid
@@ -26,17 +27,16 @@ from __future__ import annotations
 
 import numpy as np
 
+from oralscan.runtime.memory import FREE, OCCUPIED, UNKNOWN
 from oralscan.runtime.workspace import WorkspaceConfig
 
-__all__ = ["frustum_segments", "voxel_indices", "occupied_voxels", "rim_voxels", "voxel_centres",
+__all__ = ["frustum_segments", "frontier_mask", "memory_voxel_indices", "evenly", "voxel_indices",
            "point_density", "nearest_tooth_coverage", "colour_ramp", "NO_VALUE_RGBA"]
 
 NO_VALUE_RGBA = (150, 150, 150, 255)
 """Colour of a point without a value (no tooth near it)."""
 
 _RAMP = np.array([[215, 48, 39], [254, 224, 139], [26, 152, 80]], dtype=np.float64)  # red, yellow, green
-_NEIGHBOURS = np.array([(i, j, k) for i in (-1, 0, 1) for j in (-1, 0, 1) for k in (-1, 0, 1)
-                        if (i, j, k) != (0, 0, 0)], dtype=np.int64)
 
 
 def frustum_segments(K: np.ndarray, width: int, height: int, near: float, far: float) -> np.ndarray:
@@ -76,29 +76,36 @@ def voxel_indices(points: np.ndarray, ws: WorkspaceConfig) -> tuple[np.ndarray, 
     return ijk, inside
 
 
-def occupied_voxels(points: np.ndarray, ws: WorkspaceConfig) -> np.ndarray:
-    """(M, 3) int64, the distinct voxels holding at least one of ``points`` (N, 3) m, sorted."""
-    ijk, inside = voxel_indices(points, ws)
-    flat = np.unique(np.ravel_multi_index(tuple(ijk[inside].T), ws.grid_shape))
-    return np.stack(np.unravel_index(flat, ws.grid_shape), axis=1).astype(np.int64)
+def frontier_mask(states: np.ndarray) -> np.ndarray:
+    """(nx, ny, nz) bool: the frontier of voxel states (nx, ny, nz) uint8 (UNKNOWN / FREE /
+    OCCUPIED): unknown voxels with a free 6-neighbour (module docstring)."""
+    free = np.asarray(states) == FREE
+    near = np.zeros_like(free)
+    near[1:] |= free[:-1]
+    near[:-1] |= free[1:]
+    near[:, 1:] |= free[:, :-1]
+    near[:, :-1] |= free[:, 1:]
+    near[:, :, 1:] |= free[:, :, :-1]
+    near[:, :, :-1] |= free[:, :, 1:]
+    return near & (np.asarray(states) == UNKNOWN)
 
 
-def rim_voxels(occupied: np.ndarray, shape: tuple[int, int, int], dense_neighbours: int = 6) -> np.ndarray:
-    """(M,) bool: which of the ``occupied`` voxels (M, 3) have fewer than ``dense_neighbours``
-    occupied 26-neighbours (the scanned surface's rim; see the module docstring)."""
-    occ = np.asarray(occupied, dtype=np.int64).reshape(-1, 3)
-    if len(occ) == 0:
-        return np.zeros(0, dtype=bool)
-    grid = np.zeros(tuple(np.asarray(shape) + 2), dtype=bool)
-    grid[tuple((occ + 1).T)] = True
-    nb = occ[:, None, :] + 1 + _NEIGHBOURS[None, :, :]          # (M, 26, 3) in the padded grid
-    count = grid[nb[..., 0], nb[..., 1], nb[..., 2]].sum(axis=1)
-    return count < dense_neighbours
+def memory_voxel_indices(states: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``(occupied (n,) uint32, frontier (m,) uint32)``: ascending flat C-order indices
+    ``(i·ny + j)·nz + k`` of the occupied and the frontier voxels of states (nx, ny, nz) uint8."""
+    st = np.asarray(states)
+    if st.ndim != 3 or st.size >= 2**32:
+        raise ValueError(f"states must be a (nx, ny, nz) grid of < 2^32 voxels, got shape {st.shape}")
+    occupied = np.flatnonzero(st == OCCUPIED).astype(np.uint32)
+    frontier = np.flatnonzero(frontier_mask(st)).astype(np.uint32)
+    return occupied, frontier
 
 
-def voxel_centres(ijk: np.ndarray, ws: WorkspaceConfig) -> np.ndarray:
-    """(M, 3) m world centres of voxels ``ijk`` (M, 3)."""
-    return ws.grid_origin + (np.asarray(ijk, dtype=np.float64) + 0.5) * ws.voxel_size
+def evenly(values: np.ndarray, cap: int) -> np.ndarray:
+    """``values`` (n, ...) when n <= ``cap``, else every ⌈n / cap⌉-th row (at most ``cap`` rows)."""
+    if len(values) <= cap:
+        return values
+    return values[::int(np.ceil(len(values) / cap))]
 
 
 def point_density(points: np.ndarray, ws: WorkspaceConfig) -> np.ndarray:

@@ -49,12 +49,10 @@ import numpy as np
 from oralscan.drivers import bus, protocol
 from oralscan.drivers.fr3.driver import FR3Driver
 from oralscan.drivers.fr3.driver_config import DriverConfig
-from oralscan.drivers.protocol import Keys, ProtocolError
+from oralscan.drivers.protocol import Keys, ProtocolError, ToothCoverage
 from oralscan.drivers.scanner.driver import ScannerDriver
 from oralscan.drivers.scanner.source import DepthSource, Intrinsics
 from oralscan.runtime.kinematics import Kinematics
-from oralscan.runtime.live_view import (TOOTH_COVERAGE, ToothCoverage, encode_tooth_coverage,
-                                        tooth_coverage_key)
 from oralscan.sim_twin.coverage import CoverageConfig, CoverageTracker
 from oralscan.sim_twin.jaws import JawModel, ReferenceSurfaces, generate_jaw, load_teeth3ds
 from oralscan.sim_twin.jaws.splits import HELD_OUT_SEEDS, TRAIN_SEEDS
@@ -236,8 +234,7 @@ class Evaluator:
     def subscribe(self, session) -> list:
         """Subscribe to the runtime's decisions and declare the per-tooth coverage publisher."""
         k = self.keys
-        self._coverage_pub = session.declare_publisher(tooth_coverage_key(k.namespace),
-                                                       encoding=bus.encoding_for(TOOTH_COVERAGE))
+        self._coverage_pub = bus.Publisher(session, k.tooth_coverage, protocol.TOOTH_COVERAGE)
         return [bus.subscribe(session, k.policy_step, protocol.POLICY_STEP, self._steps.put),
                 bus.subscribe(session, k.cloud, protocol.POINT_CLOUD2, self._cloud.put),
                 bus.subscribe(session, k.status, protocol.RUNTIME_STATUS, self._status.put)]
@@ -282,7 +279,7 @@ class Evaluator:
                            c_teeth=float(t.c_teeth), c_adj_gum=float(t.c_adj_gum),
                            avg_coverage=float(t.c_bar), tau_cov=float(self.cov_cfg.tau_cov))
         try:
-            self._coverage_pub.put(encode_tooth_coverage(tc))
+            self._coverage_pub.put(protocol.tooth_coverage(tc))
         except ProtocolError:
             pass  # a tooth without samples gives NaN coverage: nothing valid to show this step
 

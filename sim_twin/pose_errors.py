@@ -26,10 +26,9 @@ see the true joints, so every error condition executes the same path and renders
 (same scanner-noise seed) and the difference between conditions is the integration pose alone.
 
 :class:`PerturbedScanSession` is a :class:`~oralscan.runtime.session.ScanSession` whose capture
-pose goes through the errors and then, when a
-:class:`~oralscan.runtime.registration.PoseCorrector` is given, through the online correction
-(the hook ``ScanSession.step`` itself will gain, see ``docs/registration.md``). It replaces the
-session's capture-pose resolver. :class:`PerturbedRollout` runs lockstep episodes with it.
+pose goes through the errors (it replaces the session's capture-pose resolver) and then, when a
+:class:`~oralscan.runtime.registration.PoseCorrector` is given, through the session's own online
+correction hook (``docs/registration.md``). :class:`PerturbedRollout` runs lockstep episodes with it.
 
 Training: :class:`PoseErrorRandomization` (off by default) and :func:`sample_pose_errors` draw
 one :class:`PoseErrorConfig` per episode from ranges, so a policy can see realistic memories.
@@ -50,7 +49,7 @@ from oralscan.runtime.observation import DepthFrame
 from oralscan.runtime.policy import Policy
 from oralscan.runtime.pose_history import (CapturedPose, CapturePoseResolver, DropCounter, JointHistoryConfig,
                                            JointStateHistory, StampError)
-from oralscan.runtime.registration import PoseCorrector, RegistrationReport, depth_points
+from oralscan.runtime.registration import AnchorEstimate, PoseCorrector, RegistrationReport
 from oralscan.runtime.session import DecisionGate, ScanSession, SessionConfig, StepRecord
 from oralscan.sim_twin.metrics import episode_metrics, is_success, lower_tail_quantile
 from oralscan.sim_twin.rollout import EpisodeResult, LockstepRollout, RolloutError
@@ -257,41 +256,31 @@ class SurfaceFit:
         return cur, T
 
 
-class _IntegrationPoseResolver(CapturePoseResolver):
-    """Capture pose = believed pose (errors), then the online correction (if any)."""
+class _BelievedPoseResolver(CapturePoseResolver):
+    """Capture pose = the believed pose (errors applied); the true one is kept for the log."""
 
-    def __init__(self, session: "PerturbedScanSession", model: PoseErrorModel) -> None:
-        super().__init__(session.kinematics, model.T_world_base)
-        self._session = session
+    def __init__(self, model: PoseErrorModel, kinematics: Kinematics) -> None:
+        super().__init__(kinematics, model.T_world_base)
         self._model = model
+        self.T_true: np.ndarray | None = None
+        """(4, 4) the true pose of the last resolved frame."""
 
     def resolve(self, history: JointStateHistory, stamp_ns: int, drops: DropCounter) -> CapturedPose | None:
-        s = self._session
         try:
             T_kin, _ = self._model.believed_pose(history, stamp_ns)
-            T_true = self._model.true_pose(history, stamp_ns)
+            self.T_true = self._model.true_pose(history, stamp_ns)
             joints = history.at(stamp_ns)
         except StampError as exc:
             drops.count(exc.reason)
             return None
-        T_used = T_kin
-        if s.corrector is not None and s.pending_frame is not None:
-            f = s.pending_frame
-            cfg = s.corrector.cfg
-            pts = depth_points(f.depth, f.K, cfg.depth_min, cfg.depth_max)
-            T_used, report = s.corrector.correct(pts, T_kin, s.memory.cloud())
-            s.log.reports.append(report)
-            if not report.integrate:
-                drops.count("registration")
-                return None
-        s.log.T_true.append(T_true)
-        s.log.T_kin.append(T_kin)
-        s.log.T_used.append(T_used)
-        return CapturedPose(int(stamp_ns), joints, T_used)
+        return CapturedPose(int(stamp_ns), joints, T_kin)
 
 
 class PerturbedScanSession(ScanSession):
     """A scan session whose frames are integrated with an erroneous (and optionally corrected) pose.
+
+    The errors replace the session's capture-pose resolver; the correction is the session's own
+    hook (:class:`~oralscan.runtime.session.ScanSession` ``corrector``).
 
     Args:
         policy, kinematics, cfg, T_world_base: as :class:`ScanSession` (``kinematics`` is the
@@ -304,38 +293,41 @@ class PerturbedScanSession(ScanSession):
     def __init__(self, policy: Policy, kinematics: Kinematics, cfg: SessionConfig = SessionConfig(),
                  T_world_base: np.ndarray = np.eye(4), errors: PoseErrorConfig = PoseErrorConfig(),
                  corrector: PoseCorrector | None = None, seed: int = 0) -> None:
-        super().__init__(policy, kinematics, cfg, T_world_base)
-        self.corrector = corrector
+        super().__init__(policy, kinematics, cfg, T_world_base, corrector)
         self.error_model = PoseErrorModel(kinematics, errors, self.T_world_base, seed)
-        self.pending_frame: DepthFrame | None = None
         self.log = PoseLog()
-        self._resolver = _IntegrationPoseResolver(self, self.error_model)
+        self._resolver = self._believed = _BelievedPoseResolver(self.error_model, kinematics)
 
     def reset(self, workspace, success_fn=None, start_ns: int = 0) -> None:
-        """As :meth:`ScanSession.reset`; also resets the errors' clock (``start_ns``), the
-        corrector and the pose log."""
+        """As :meth:`ScanSession.reset`; also resets the errors' clock (``start_ns``) and the
+        pose log."""
         super().reset(workspace, success_fn)
         self.error_model.reset(start_ns)
-        if self.corrector is not None:
-            self.corrector.reset()
         self.log = PoseLog()
 
     def step(self, frame: DepthFrame, history: JointStateHistory) -> StepRecord | None:
-        """As :meth:`ScanSession.step`, with the perturbed (and corrected) capture pose."""
-        self.pending_frame = frame
-        try:
-            return super().step(frame, history)
-        finally:
-            self.pending_frame = None
+        """As :meth:`ScanSession.step`, with the perturbed capture pose; logs the poses of an
+        integrated frame and every registration report."""
+        before = None if self.corrector is None else self.corrector.last_report
+        record = super().step(frame, history)
+        if self.corrector is not None and self.corrector.last_report is not before:
+            self.log.reports.append(self.corrector.last_report)
+        if record is not None:
+            self.log.T_true.append(self._believed.T_true)
+            self.log.T_kin.append(record.T_world_scanner_kinematic)
+            self.log.T_used.append(record.T_world_scanner_capture)
+        return record
 
 
 @dataclass
 class PerturbedEpisode:
-    """A lockstep episode under pose errors: the rollout's result and the pose log."""
+    """A lockstep episode under pose errors: the rollout's result (its reconstruction re-anchored
+    when ``anchor`` is not None, :meth:`ScanSession.reconstruction`) and the pose log."""
 
     result: EpisodeResult
     log: PoseLog
     corrector: PoseCorrector | None
+    anchor: AnchorEstimate | None = None
 
 
 class PerturbedRollout(LockstepRollout):
@@ -401,7 +393,7 @@ class PerturbedRollout(LockstepRollout):
             if not session.done:
                 arm.command(record.T_target)
         h = np.asarray(hist, dtype=np.float64).reshape(-1, 3)
-        recon = np.array(session.memory.cloud(), dtype=np.float32)
+        recon, anchor = session.reconstruction()
         metrics = episode_metrics(recon, self.reference, h[:, 0], cfg.session.horizon, cfg.coverage.tau_cov,
                                   session.termination)
         result = EpisodeResult(
@@ -411,4 +403,4 @@ class PerturbedRollout(LockstepRollout):
             sim_time_s=t * 1e-9, wall_time_s=time.perf_counter() - wall0, ik_failures=arm.ik_failures,
             clamped_steps=clamped, invalid_actions=session.invalid_actions, contacts=arm.contacts(),
             tau_cov=cfg.coverage.tau_cov, T_world_jaw=self.T_world_jaw.copy())
-        return PerturbedEpisode(result, session.log, corrector)
+        return PerturbedEpisode(result, session.log, corrector, anchor)

@@ -193,8 +193,9 @@ def test_acl_denies_by_default_and_grants_commands_to_the_runtime_only():
         assert {r for r in roles if _allowed(acl, r, "ingress", "query", key)} == {"operator"}
         servers = {r for r in roles if _allowed(acl, r, "ingress", "declare_queryable", key)}
         assert servers == {"runtime"}
+    # who receives commands: the drivers, viewers, and the runtime itself (it watches its own key)
     assert {r for r in roles if _allowed(acl, r, "egress", "put", KEYS.joint_command)} == {
-        "arm_driver", "twin", "operator", "monitor"}
+        "arm_driver", "twin", "operator", "monitor", "runtime"}
     # Nothing grants anything outside the namespace, and every grant names a real key.
     for rule in acl["rules"]:
         assert all(k.startswith(KEYS.namespace + "/") for k in rule["key_exprs"])

@@ -292,8 +292,9 @@ def test_collect_over_the_bus_against_the_twin_then_solve_and_verify(tmp_path):
     true = perturbed_mount(description.load_mount(), OFFSET_T, OFFSET_R)
     write_mount(tmp_path / "true_mount.toml", true)
     # the realtime twin on a loaded shared machine: tolerate longer stream pauses than the robot
-    rt = (CONFIG_DIR / "twin.toml").read_text() + (
-        "\n[safety.staleness]\njoint_state_hold_s = 0.15\njoint_state_fault_s = 1.0\ndepth_hold_s = 0.5\n")
+    rt = (CONFIG_DIR / "twin.toml").read_text().replace(
+        "joint_state_fault_s = 0.5 ", "joint_state_fault_s = 1.0 ").replace(
+        "[safety.staleness]\n", "[safety.staleness]\ndepth_hold_s = 0.5\n")
     (tmp_path / "runtime.toml").write_text(rt)
     for name, seed, n in (("cal", 0, 8), ("fresh", 1, 5)):
         (tmp_path / f"{name}.toml").write_text(

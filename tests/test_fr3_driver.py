@@ -413,3 +413,40 @@ def test_shipped_config_is_the_default_and_bad_values_name_the_key():
         from_dict(DriverConfig, {"streamer": {"dt": 0.002}})
     with pytest.raises(ConfigError, match="lower_torque_thresholds"):
         from_dict(DriverConfig, {"collision": {"lower_torque_thresholds": [30.0] * 7}})
+
+
+def test_one_commander_at_a_time_foreign_commands_are_refused_and_reported():
+    """The driver follows the first publisher it applies; a second one on the key is refused and
+    counted (its future-stamped command never poisons the stamp order), the status names the
+    commander, and only after the commander is silent for commander_timeout may another take over."""
+    robot = FakeRobot(Q0, realtime=True)
+    cfg = from_dict(DriverConfig, {"commander_timeout": 0.2})
+    away = Q0 + np.array([0.1, 0.0, 0.0, 0.0, 0.0, 0.0, 0.1])
+    with _rig(7462, robot, cfg) as (driver, b):
+        ours = bus.Publisher(b, KEYS.joint_command, p.JOINT_STATE)
+        stranger = bus.Publisher(b, KEYS.joint_command, p.JOINT_STATE)
+        assert ours.source_id != stranger.source_id
+        assert _wait(lambda: (ours.put(p.joint_state(time.time_ns(), Q0, np.zeros(7))),
+                              driver.stats.commands_applied > 0)[1])
+        assert driver.status_message().commander == ours.source_id
+        applied = driver.stats.commands_applied
+        for i in range(30):  # both stream, interleaved: only ours is applied
+            ours.put(p.joint_state(time.time_ns(), Q0, np.zeros(7)))
+            time.sleep(0.005)
+            stamp = time.time_ns() + (3600 * 10**9 if i == 29 else 0)
+            stranger.put(p.joint_state(stamp, away, np.zeros(7)))
+            time.sleep(0.005)
+        assert _wait(lambda: driver.stats.commands_foreign >= 25)
+        stats, status = driver.stats, driver.status_message()
+        assert stats.commands_applied > applied and status.commander == ours.source_id
+        assert status.commands_foreign == stats.commands_foreign >= 25
+        np.testing.assert_allclose(robot.writes, np.broadcast_to(Q0, robot.writes.shape), atol=1e-12)
+        # ours still commands after the stranger's future stamp: nothing is poisoned
+        before = driver.stats.commands_applied
+        assert _wait(lambda: (ours.put(p.joint_state(time.time_ns(), Q0, np.zeros(7))),
+                              driver.stats.commands_applied > before)[1])
+        # ours falls silent: after commander_timeout the stranger may take over (and is named)
+        time.sleep(0.3)
+        assert _wait(lambda: (stranger.put(p.joint_state(time.time_ns(), Q0, np.zeros(7))),
+                              driver.status_message().commander == stranger.source_id)[1])
+        assert not driver.fault_latched

@@ -62,6 +62,7 @@ def _valid_messages() -> dict[str, object]:
         p.STRING: p.make(p.STRING, data='{"jaw": "held-out:0"}'),
         p.ESTOP: p.make(p.ESTOP, header=p.header(T0, ""), engaged=True, source="ctl",
                         reason="fuzz"),
+        p.MEMORY_VOXELS: p.memory_voxels(T0, 3, [0.1, -0.2, 0.3], 0.002, (4, 5, 6), [0, 7, 119], [1, 8]),
     }
     for t in p.MESSAGE_TYPES:
         stamped = "header" in p.msg_class(t).__dataclass_fields__

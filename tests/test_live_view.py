@@ -8,9 +8,10 @@ advertised FileDescriptorSet, JSON. foxglove-sdk 0.30 speaks the subprotocol ``f
 
 - ``test_view_serves_every_channel_of_a_replayed_scan``: the view runs as its own process
   (``python -m oralscan.runtime.live_view``), a Zenoh client of the test's session; the test
-  replays the integration scan's recording (``test_service_twin.twin_scan``, shared with the other
-  integration tests) onto the bus, plus the per-tooth coverage the twin's evaluator is to publish,
-  and every channel must arrive with decodable messages.
+  replays the integration scan's recording (``test_service_twin.twin_scan``, a short real twin
+  scan shared with the other integration tests; it holds the runtime's MemoryVoxels) onto the
+  bus, plus the per-tooth coverage the twin's evaluator publishes, and every channel must arrive
+  with decodable messages; the voxel cubes must be the memory voxels the runtime published.
 - ``test_view_during_live_twin_scan`` (slow): the same during a real ``oralscan-runtime --robot
   twin --once`` scan, the view connected to the runtime's endpoint.
 """
@@ -33,17 +34,13 @@ from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
 from websockets.sync.client import connect
 
 from oralscan.drivers import bus, protocol
-from oralscan.drivers.protocol import Keys, ProtocolError
+from oralscan.drivers.protocol import TOOTH_COVERAGE, Keys, ToothCoverage, encode_tooth_coverage
 from oralscan.runtime.cli import free_port
-from oralscan.runtime.live_view import (RAW_TOPICS, TOOTH_COVERAGE, LiveView, LiveViewConfig,
-                                        ToothCoverage, decode_tooth_coverage, encode_tooth_coverage,
-                                        open_bus, tooth_coverage_key, view_topics)
-from oralscan.runtime.memory import OCCUPIED, TriStateMemory
+from oralscan.runtime.live_view import RAW_TOPICS, LiveView, LiveViewConfig, open_bus, view_topics
 from oralscan.runtime.recorder import read_raw
 from oralscan.runtime.runtime_config import CONFIG_DIR, load_runtime_config
-from oralscan.runtime.view_scene import (NO_VALUE_RGBA, colour_ramp, frustum_segments,
-                                         nearest_tooth_coverage, occupied_voxels, point_density,
-                                         rim_voxels)
+from oralscan.runtime.view_scene import (NO_VALUE_RGBA, colour_ramp, evenly, frustum_segments,
+                                         nearest_tooth_coverage, point_density)
 
 SUBPROTOCOLS = ["foxglove.sdk.v1", "foxglove.websocket.v1"]
 WORKSPACE = load_runtime_config(CONFIG_DIR / "twin.toml").workspace
@@ -85,8 +82,6 @@ class FoxgloveClient:
         enc, name = channel["encoding"], channel["schemaName"]
         if enc == "cdr":
             assert channel["schemaEncoding"] == "ros2msg"
-            if name == TOOTH_COVERAGE:
-                return decode_tooth_coverage(payload, name)
             return protocol.decode(name, payload, name)
         if enc == "json":
             return json.loads(payload)
@@ -125,7 +120,7 @@ class FoxgloveClient:
 
 def _expected_topics(ns: str = "oralscan") -> set[str]:
     keys = Keys(ns)
-    raw = {Keys.topic(getattr(keys, name)) for name in RAW_TOPICS} | {Keys.topic(tooth_coverage_key(ns))}
+    raw = {Keys.topic(getattr(keys, name)) for name in RAW_TOPICS}
     return raw | set(view_topics(ns).values())
 
 
@@ -166,13 +161,24 @@ def _check_every_channel(client: FoxgloveClient) -> None:
 
 
 def _check_scene(client: FoxgloveClient) -> None:
-    """The derived channels carry the scene: frustum in the scanner frame, voxels, coloured cloud."""
+    """The derived channels carry the scene: frustum in the scanner frame, the memory's voxels as
+    cubes (exactly the published MemoryVoxels, up to the cap), coloured cloud."""
     topics = view_topics("oralscan")
     frustum = client.messages[topics["frustum"]][-1][2]
     assert frustum.entities[0].frame_id == "scanner" and len(frustum.entities[0].lines[0].points) == 32
-    voxels = client.messages[topics["voxels"]][-1][2]
-    names = {e.id: len(e.cubes) for e in voxels.entities}
-    assert set(names) == {"occupied", "frontier"} and names["occupied"] + names["frontier"] > 0
+    cap = LiveViewConfig().max_voxels
+    published = {protocol.stamp_ns(m[2]): protocol.memory_voxels_arrays(m[2])
+                 for m in client.messages["/oralscan/runtime/memory_voxels"]}
+    for _, _, update in client.messages[topics["voxels"]]:
+        cubes = {e.id: np.array([[c.pose.position.x, c.pose.position.y, c.pose.position.z] for c in e.cubes])
+                 for e in update.entities}
+        assert set(cubes) == {"occupied", "frontier"}
+        stamp = update.entities[0].timestamp.seconds * 1_000_000_000 + update.entities[0].timestamp.nanos
+        mv = published[stamp]                         # drawn from a MemoryVoxels the client also got
+        assert len(mv.occupied) > 0 and len(mv.frontier) > 0
+        for kind, flat in (("occupied", mv.occupied), ("frontier", mv.frontier)):
+            want = mv.origin + (np.stack(np.unravel_index(evenly(flat, cap), mv.shape), axis=1) + 0.5) * mv.voxel_size
+            np.testing.assert_allclose(cubes[kind].reshape(-1, 3), want, atol=1e-9)
     cloud = client.messages[topics["cloud"]][-1][2]
     assert cloud.frame_id == "world" and cloud.point_stride == 24
     assert [f.name for f in cloud.fields] == ["x", "y", "z", "red", "green", "blue", "alpha", "density", "coverage"]
@@ -197,33 +203,16 @@ def test_frustum_far_corners_project_to_image_corners():
         frustum_segments(K, 144, 120, 0.02, 0.01)
 
 
-def test_occupied_voxels_from_cloud_equal_the_memory_occupied_set():
-    """The view's voxels (from the cloud alone) are exactly the memory's occupied voxels."""
-    memory = TriStateMemory(WORKSPACE)
-    rng = np.random.default_rng(3)
-    for _ in range(3):
-        depth = (0.008 + 0.006 * rng.random((120, 144))).astype(np.float32)
-        depth[rng.random(depth.shape) < 0.2] = np.nan
-        T = np.eye(4)
-        T[:3, :3] = np.diag([1.0, -1.0, -1.0])          # looking down -z at the workspace centre
-        T[:3, 3] = np.asarray(WORKSPACE.centre) + rng.normal(0, 0.004, 3) + [0, 0, 0.012]
-        memory.update(depth, K, T)
-    want = np.argwhere(memory.states() == OCCUPIED)
-    got = occupied_voxels(memory.cloud(), WORKSPACE)
-    assert len(want) > 50
-    assert np.array_equal(got, want)
-    density = point_density(memory.cloud(), WORKSPACE)
-    assert density.min() >= 1 and density.sum() >= len(density)
+def test_point_density_counts_points_per_voxel():
+    pts = WORKSPACE.grid_origin + np.array([[0.0005, 0.0005, 0.0005], [0.0015, 0.0005, 0.0005],
+                                            [0.0025, 0.0005, 0.0005], [-0.001, 0.0, 0.0]])
+    assert point_density(pts, WORKSPACE).tolist() == [2.0, 2.0, 1.0, 0.0]   # last one outside the grid
 
 
-def test_rim_voxels_are_the_edge_of_a_sheet():
-    sheet = np.array([(i, j, 5) for i in range(10) for j in range(10)])
-    rim = rim_voxels(sheet, (20, 20, 20), dense_neighbours=6)
-    edge = (sheet[:, 0] == 0) | (sheet[:, 0] == 9) | (sheet[:, 1] == 0) | (sheet[:, 1] == 9)
-    corner_free = ~edge
-    assert not rim[corner_free].any()
-    assert rim[edge].all()                 # an edge voxel of a sheet has 5 (3 at corners) neighbours
-    assert rim_voxels(np.zeros((0, 3)), (5, 5, 5)).shape == (0,)
+def test_voxel_cap_draws_every_kth_voxel():
+    flat = np.arange(25)
+    assert evenly(flat, 30) is flat
+    assert evenly(flat, 10).tolist() == list(range(0, 25, 3)) and len(evenly(flat, 10)) <= 10
 
 
 def test_points_take_the_coverage_of_the_nearest_tooth_and_colours_ramp():
@@ -233,21 +222,6 @@ def test_points_take_the_coverage_of_the_nearest_tooth_and_colours_ramp():
     assert cov[0] == pytest.approx(0.2) and cov[1] == pytest.approx(0.9) and np.isnan(cov[2])
     rgba = colour_ramp(np.array([0.0, 1.0, np.nan]))
     assert rgba[0, 0] > rgba[0, 1] and rgba[1, 1] > rgba[1, 0] and tuple(rgba[2]) == NO_VALUE_RGBA
-
-
-def test_tooth_coverage_round_trip_and_refusals():
-    tc = ToothCoverage(7, 4, np.array([31, 41]), np.array([0.5, 1.0]), np.zeros((2, 3)), 0.7, 0.4, 0.55, 3e-4)
-    back = decode_tooth_coverage(encode_tooth_coverage(tc), TOOTH_COVERAGE)
-    assert back.stamp_ns == 7 and back.step_index == 4 and back.tooth_ids.tolist() == [31, 41]
-    assert np.allclose(back.coverage, [0.5, 1.0])
-    with pytest.raises(ProtocolError, match="schema"):
-        decode_tooth_coverage(encode_tooth_coverage(tc), protocol.STRING)
-    for bad in (dict(coverage=np.array([0.5, 1.5])), dict(tooth_ids=np.array([31, 31])),
-                dict(tooth_ids=np.array([31, 9])), dict(centroids=np.zeros((1, 3)))):
-        with pytest.raises(ProtocolError):
-            encode_tooth_coverage(ToothCoverage(**{**tc.__dict__, **bad}))
-    with pytest.raises(ProtocolError, match="malformed"):
-        decode_tooth_coverage(b"\x00\x01\x00\x00\x01\x02")
 
 
 def test_view_config_refuses_bad_values():
@@ -350,19 +324,35 @@ def test_view_serves_every_channel_of_a_replayed_scan():
             sent = _replay(hub, scan.mcap, duration_s=3.0)
             contact = protocol.make(protocol.CONTACT_EVENT, header=protocol.header(time.time_ns(), "world"),
                                     body_a="scanner", body_b="jaw", penetration=0.0002, force=1.5)
-            bus.Publisher(hub, Keys().contact, protocol.CONTACT_EVENT).put(contact)
+            # a contact and a safety event (a short scan need not have either), as the twin and the
+            # supervisor would publish them
+            event = protocol.make(protocol.SAFETY_EVENT, header=protocol.header(time.time_ns(), "world"),
+                                  rule=3, rule_name="tcp_speed", reaction=1,
+                                  detail="tcp speed 0.06 m/s > 0.05 m/s", value=0.06, limit=0.05)
+            for topic, key, typename, msg in (("/oralscan/twin/contact", Keys().contact, protocol.CONTACT_EVENT, contact),
+                                              ("/oralscan/runtime/safety_event", Keys().safety_event,
+                                               protocol.SAFETY_EVENT, event)):
+                sent.setdefault(topic, []).append(bus.Publisher(hub, key, typename).put(msg))
             coverage = _jaw_tooth_coverage(time.time_ns(), metrics.get("steps", 0), per_tooth)
             payload = encode_tooth_coverage(coverage)
-            hub.put(tooth_coverage_key("oralscan"), payload, encoding=bus.encoding_for(TOOTH_COVERAGE))
+            hub.put(Keys().tooth_coverage, payload, encoding=bus.encoding_for(TOOTH_COVERAGE))
+            sent.setdefault("/oralscan/twin/coverage", []).append(payload)
             # the recording's last cloud again, so the view colours it by the coverage just sent
             bus.Publisher(hub, Keys().cloud, protocol.POINT_CLOUD2).put_payload(sent["/oralscan/runtime/cloud"][-1])
             want = _expected_topics()
             cloud_topic = view_topics("oralscan")["cloud"]
+            # the recording holds the twin's own coverage too: wait for the view to show ours
+            ours = {f"t{t}": float(np.float32(c)) for t, c in zip(coverage.tooth_ids, coverage.coverage)}
+            ours_values = set(np.round(coverage.coverage.astype(np.float32), 5))
+
+            def coloured_by_ours(cloud) -> bool:
+                v = _cloud_field(cloud, "coverage")
+                return np.isfinite(v).any() and set(np.round(v[np.isfinite(v)], 5)) <= ours_values
 
             def done(c: FoxgloveClient) -> bool:
-                coloured = any(np.isfinite(_cloud_field(m[2], "coverage")).any()
-                               for m in c.messages.get(cloud_topic, []))
-                return set(c.messages) >= want and coloured
+                shown = [m[2]["teeth"] for m in c.messages.get("/oralscan/view/coverage", [])]
+                return (set(c.messages) >= want and bool(shown) and shown[-1] == pytest.approx(ours)
+                        and any(coloured_by_ours(m[2]) for m in c.messages.get(cloud_topic, [])))
             client.collect(done, timeout_s=30)
         finally:
             if client is not None:
@@ -376,11 +366,8 @@ def test_view_serves_every_channel_of_a_replayed_scan():
         if topic in sent:
             assert all(payload in sent[topic] for _, payload, _ in items), topic
     assert len(client.messages["/oralscan/arm/joint_states"]) < len(sent["/oralscan/arm/joint_states"])
-    cov = client.messages["/oralscan/view/coverage"][-1][2]
-    assert cov["teeth"] == pytest.approx({f"t{t}": c for t, c in zip(coverage.tooth_ids, coverage.coverage)})
-    values = [_cloud_field(m[2], "coverage") for m in client.messages[cloud_topic]]
-    coloured = next(v for v in values if np.isfinite(v).any())
-    assert set(np.round(coloured[np.isfinite(coloured)], 5)) <= set(np.round(coverage.coverage.astype(np.float32), 5))
+    assert client.messages["/oralscan/view/coverage"][-1][2]["teeth"] == pytest.approx(ours)
+    assert any(coloured_by_ours(m[2]) for m in client.messages[cloud_topic])
 
 
 def _cloud_field(cloud, name: str) -> np.ndarray:
@@ -394,10 +381,9 @@ def _cloud_field(cloud, name: str) -> np.ndarray:
 def test_view_during_live_twin_scan():
     """A real twin scan with the view attached to the runtime's endpoint; the test plays the
     twin evaluator's coverage publisher (that side is not wired yet)."""
-    from test_service_twin import RELAXED_STALENESS
     root = Path(tempfile.mkdtemp(prefix="oralscan-view-scan-"))
     cfg = root / "twin.toml"
-    cfg.write_text((CONFIG_DIR / "twin.toml").read_text() + "\n" + RELAXED_STALENESS)
+    cfg.write_text((CONFIG_DIR / "twin.toml").read_text())
     port = free_port()
     runtime = subprocess.Popen(
         [sys.executable, "-m", "oralscan.runtime.cli", "--robot", "twin", "--once", "--horizon", "12",
@@ -414,7 +400,7 @@ def test_view_during_live_twin_scan():
             want = _expected_topics() - {"/oralscan/twin/contact"}   # only if the scanner touched the jaw
             deadline = time.monotonic() + 240
             while time.monotonic() < deadline and not set(client.messages) >= want and runtime.poll() is None:
-                s.put(tooth_coverage_key("oralscan"), encode_tooth_coverage(tc),
+                s.put(Keys().tooth_coverage, encode_tooth_coverage(tc),
                       encoding=bus.encoding_for(TOOTH_COVERAGE))
                 client.collect(lambda c: set(c.messages) >= want, timeout_s=1.0)
         out, _ = runtime.communicate(timeout=240)
@@ -459,7 +445,14 @@ def _referenced_topics(config) -> set[str]:
     return found
 
 
+def _recorded_topics(ns: str = "oralscan") -> set[str]:
+    """Every topic a recording can hold: the runtime records every bus topic of ``protocol.Keys``."""
+    return {Keys.topic(key) for key in Keys(ns).topics()}
+
+
 def test_shipped_layout_opens_the_panels_on_served_topics():
+    """The layout cannot go stale silently: every topic a panel names is one the live server
+    advertises or one a recording holds, and the panels the issue asks for are there."""
     layout = json.loads(LAYOUT.read_text())
     by_id = layout["configById"]
     ids = _panel_ids(layout["layout"], by_id)
@@ -467,7 +460,16 @@ def test_shipped_layout_opens_the_panels_on_served_topics():
     kinds = {i.split("!")[0] for i in ids}
     assert {"3D", "Image", "Plot", "StateTransitions", "RawMessages"} <= kinds
     topics = _referenced_topics(by_id)
-    assert topics <= _expected_topics(), topics - _expected_topics()
-    # the recording's topics drive the panels too: every bus topic used is one the recorder keeps
-    # or the twin's coverage topic (live view extras are under /oralscan/view/)
-    assert {"/oralscan/tf", "/oralscan/scanner/depth", "/oralscan/runtime/cloud", "/oralscan/runtime/status"} <= topics
+    known = _expected_topics() | _recorded_topics()
+    assert topics <= known, f"layout topics neither served nor recorded: {sorted(topics - known)}"
+    assert {"/oralscan/tf", "/oralscan/scanner/depth", "/oralscan/runtime/cloud", "/oralscan/runtime/status",
+            "/oralscan/runtime/memory_voxels", "/oralscan/view/voxels", "/oralscan/twin/coverage"} <= topics
+    # what the live view derives is live only; everything else the layout uses is also recorded
+    assert topics - set(view_topics("oralscan").values()) <= _recorded_topics()
+
+
+def test_layout_check_catches_a_stale_topic():
+    layout = json.loads(LAYOUT.read_text())
+    layout["configById"]["RawMessages!status"]["topicPath"] = "/oralscan/runtime/old_status.state"
+    topics = _referenced_topics(layout["configById"])
+    assert "/oralscan/runtime/old_status" in topics - (_expected_topics() | _recorded_topics())

@@ -55,6 +55,11 @@ def sample_messages():
                               target_pose=p.pose_msg(_transform(rng)), termination=1, coverage=0.875),
         p.SAFETY_EVENT: p.make(p.SAFETY_EVENT, header=hdr, rule=3, reaction=1,
                                detail="tcp speed 0.2 m/s > 0.05 m/s", value=0.2, limit=0.05),
+        p.TOOTH_COVERAGE: p.tooth_coverage(p.ToothCoverage(
+            48, 5, np.array([31, 32, 41]), np.array([0.25, 1.0, 0.5]), rng.uniform(-0.05, 0.05, (3, 3)),
+            0.6, 0.4, 0.5, 3e-4)),
+        p.MEMORY_VOXELS: p.memory_voxels(49, 6, [0.4, -0.05, 0.17], 0.002, (51, 55, 30),
+                                         np.arange(100, 40_000, 38), np.arange(101, 40_000, 102)),
     }
 
 

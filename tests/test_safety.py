@@ -185,7 +185,9 @@ def test_shipped_config_matches_defaults_and_is_validated(tmp_path):
 
 def test_consistency_with_the_control_loop_settings():
     cfg = SafetyConfig()
-    check_consistency(cfg, WorkspaceConfig(), fr3.ScaledLimits(0.5, 0.05))
+    check_consistency(cfg, WorkspaceConfig(), fr3.ScaledLimits(0.5, 0.055))
+    with pytest.raises(ConfigError, match="position_margin"):  # equal margins stall at a limit
+        check_consistency(cfg, follower_limits=fr3.ScaledLimits(0.5, 0.05))
     with pytest.raises(ConfigError, match="half_extents"):
         check_consistency(cfg, WorkspaceConfig(box_hi=(0.08, 0.055, 0.03)))
     with pytest.raises(ConfigError, match="position_margin"):
@@ -429,6 +431,23 @@ def test_scanner_jaw_contact_faults_and_latches():
     ds = rig.run(30)
     assert all(d.reaction is Reaction.FAULT and not d.resync_follower for d in ds)
     assert rig.sup.status().latched.rule is Rule.CONTACT
+    rig.check()
+
+
+def test_foreign_joint_command_publisher_faults_and_reset_waits_for_it_to_go():
+    rig = moving_rig()
+    rig.sup.scan.start()
+    text = "the arm driver refused 3 joint_command sample(s) from another publisher"
+    d = rig.tick(foreign_command=text)
+    assert d.reaction is Reaction.FAULT and Rule.FOREIGN_COMMAND in d.reasons
+    assert any(e.rule is Rule.FOREIGN_COMMAND and e.detail == text for e in d.events)
+    assert rig.sup.scan.state is ScanState.FAULT
+    with pytest.raises(ResetRefused, match="foreign_command"):
+        rig.sup.reset(rig.now)
+    ds = rig.run(60)  # the report is gone: brake to rest, then the reset is accepted
+    assert all(d.reaction is Reaction.FAULT and not d.resync_follower for d in ds)
+    assert rig.sup.status().latched.rule is Rule.FOREIGN_COMMAND
+    assert rig.sup.reset(rig.now).rule is Rule.RESET
     rig.check()
 
 

@@ -111,6 +111,8 @@ class Rig:
         wait_for(lambda: self.service.supervisor.last_command is not None, 30.0, "first command")
 
     def _on_command(self, r: bus.Received) -> None:
+        if r.source != self.service._pubs["command"].source_id:
+            return  # the test's own stranger on the key (test_second_publisher_...)
         stamp, q, dq = protocol.joint_state_arrays(r.decode())
         with self._lock:
             self.commands.append((stamp, q, dq))
@@ -343,6 +345,31 @@ def test_contact_faults(rig):
     rig.to_idle()
 
 
+def test_second_publisher_on_joint_command_faults(rig):
+    """A stranger streams in-limit commands on joint_command (from the test's client session,
+    which reaches the runtime's session; the twin's arm driver is a peer behind it): the runtime
+    sees commands on its own key that it did not send and faults (foreign_command). The driver's
+    side (it refuses a second publisher and reports it) is tested in test_fr3_driver.py and with
+    the chaos proxy in tests/faults."""
+    rig.to_idle()
+    mark = rig.mark()
+    stranger = bus.Publisher(rig.client, KEYS.joint_command, protocol.JOINT_STATE)
+    q = rig.service.supervisor.last_command.q + np.array([0.05, 0.0, 0.0, 0.0, 0.0, 0.0, 0.05])
+    try:
+        deadline = time.monotonic() + 3.0
+        while time.monotonic() < deadline and "foreign_command" not in _rules(rig.events_since(mark), 3):
+            stranger.put(protocol.joint_state(time.time_ns(), q, np.zeros(7)))
+            time.sleep(0.01)
+    finally:
+        stranger.close()
+    wait_for(lambda: "foreign_command" in _rules(rig.events_since(mark), reaction=3), 5.0, "foreign_command")
+    st = rig.status()
+    assert st["state"] == "fault" and st["latched"] and "another publisher" in st["text"]
+    rig.assert_commands_inside_limits(mark)
+    rig.assert_recorded("foreign_command", mark[0])
+    rig.to_idle()
+
+
 def test_estop_brakes_at_once_while_moving(rig):
     rig.to_idle()
     rig.query(KEYS.scan_start, "{}")
@@ -385,6 +412,6 @@ def test_latched_fault_is_cleared_only_by_reset(rig):
     assert rig.status()["state"] == "idle"                 # it faulted while idle: back to idle
     ev = rig.events_since(mark)
     assert any(e[1] == "reset" and e[3].startswith("reset refused") for e in ev)
-    assert any(e[1] == "reset" and e[3].startswith("cleared estop") for e in ev)
+    assert any(e[1] == "reset" and e[3].startswith("cleared estop") for e in ev), [e for e in ev if e[1] == "reset"]
     rig.assert_commands_inside_limits(mark)
     rig.assert_recorded("reset", mark[0])

@@ -4,10 +4,10 @@ One scan (``--horizon 10``) is run per test session (:func:`twin_scan`, shared w
 ``test_replay.py``). The test's own Zenoh session listens on a free loopback port that the
 runtime connects to, and records every ``joint_command`` the runtime sends.
 
-Staleness thresholds: this 2-core host is shared and overloaded (load 6–10 while these tests were
-written); the twin's joint states then pause for up to ~130 ms now and then. The scan here uses
-``joint_state_hold_s = 0.2`` / ``joint_state_fault_s = 0.5`` so that an overloaded host does not
-end it with a (correct) stale-joint-state fault; ``test_service_faults.py`` injects that fault.
+Staleness thresholds: the shipped twin.toml's ``joint_state_hold_s = 0.2`` /
+``joint_state_fault_s = 0.5`` (this 2-core host is shared and virtualised; the twin's joint states
+pause for up to ~130 ms now and then, and the FR3's 30 / 100 ms would end the scan with a correct
+but irrelevant stale-joint-state fault); ``test_service_faults.py`` injects that fault.
 """
 
 from __future__ import annotations
@@ -40,7 +40,6 @@ from oralscan.runtime.trajectory import TrajectoryGenerator
 
 HORIZON = 10
 DT = 0.01
-RELAXED_STALENESS = "[safety.staleness]\njoint_state_hold_s = 0.2\njoint_state_fault_s = 0.5\n"
 
 
 @dataclass(frozen=True)
@@ -62,7 +61,7 @@ def twin_scan() -> TwinScan:
     """Run the scan once per test process (``test_replay.py`` reuses it)."""
     root = Path(tempfile.mkdtemp(prefix="oralscan-twin-scan-"))
     cfg = root / "twin.toml"
-    cfg.write_text((CONFIG_DIR / "twin.toml").read_text() + "\n" + RELAXED_STALENESS)
+    cfg.write_text((CONFIG_DIR / "twin.toml").read_text())
     port = free_port()
     keys = Keys()
     commands: list[tuple[int, np.ndarray, np.ndarray]] = []

@@ -35,6 +35,15 @@ positions outside the FR3 hardware limits, speeds above the FR3 velocity limits 
 than the last applied command are rejected and counted, never applied. Only the newest command
 per cycle is decoded; ones it superseded are counted as received.
 
+One commander at a time: the driver follows the publisher of the first command it applies (its
+Zenoh source id, :attr:`~oralscan.drivers.bus.Received.source`; a sample without source info
+counts as the publisher ``anonymous``) and rejects commands from any other publisher, counted in
+``commands_foreign``, until the commander has been silent for ``commander_timeout`` (robot time;
+the streamer has braked to rest long before) or a new motion starts. ``ArmStatus`` names the
+commander, so the runtime faults when the driver follows anyone else or refuses foreign commands.
+This catches a second runtime or a stray tool on the key; it is not security (source ids can be
+forged): access control (drivers/security.py) keeps strangers off ``joint_command``.
+
 Faults: a libfranka ``ControlException`` (reflex, aborted motion), ``NetworkException`` or a
 refused start latches a fault. The motion is over (libfranka stops the arm itself on a reflex);
 the driver holds — it sends no commands, discards those that arrive, keeps reading and
@@ -115,7 +124,8 @@ class DriverStats:
     status_published: int = 0     #: ArmStatus sent
     commands_received: int = 0    #: joint_command samples that arrived
     commands_applied: int = 0     #: setpoints handed to the streamer
-    commands_rejected: int = 0    #: malformed, out of range or out of order
+    commands_rejected: int = 0    #: malformed, out of range, out of order or foreign
+    commands_foreign: int = 0     #: of those: sent by another publisher than the commander
     faults: int = 0               #: faults latched
     recoveries: int = 0           #: successful recoveries
     recoveries_failed: int = 0    #: recovery queries that left the fault latched
@@ -166,6 +176,8 @@ class FR3Driver:
         self._seed = False
         self._cmd_seq = 0
         self._last_cmd_stamp = -1
+        self._commander: str | None = None
+        self._commander_ns = 0
         self._fault = False
         self._fault_text = ""
         self._fault_errors: tuple[str, ...] = ()
@@ -210,7 +222,8 @@ class FR3Driver:
             control_command_success_rate=(min(max(float(st.control_command_success_rate), 0.0), 1.0)
                                           if st is not None else 0.0),
             commands_received=self._stats.commands_received,
-            commands_rejected=self._stats.commands_rejected)
+            commands_rejected=self._stats.commands_rejected,
+            commands_foreign=self._stats.commands_foreign, commander=self._commander or "")
 
     def start(self) -> None:
         """Run :meth:`run` in a thread of its own (``oralscan-fr3-control``)."""
@@ -317,6 +330,7 @@ class FR3Driver:
         self._seed = True
         self._drain_commands()  # commands from before this motion are never applied
         self._last_cmd_stamp = -1
+        self._commander = None
         return True
 
     def _control_cycle(self) -> None:
@@ -415,12 +429,25 @@ class FR3Driver:
         except ProtocolError as exc:
             self._reject(str(exc))
             return
+        source = received.source or "anonymous"
+        follows = self._commander is not None and (
+            now_ns - self._commander_ns <= int(self.config.commander_timeout * 1e9))
+        if follows and source != self._commander:
+            self._stats.commands_foreign += 1
+            self._reject(f"joint_command from {source}, but the driver follows {self._commander}")
+            return
+        if not follows:
+            self._last_cmd_stamp = -1  # a new (or returning) commander starts its own stamp order
         if stamp < self._last_cmd_stamp:
             self._reject(f"stamp {stamp} ns is older than the last applied {self._last_cmd_stamp} ns")
             return
         if not self.streamer.set_setpoint(q, dq, now_ns):
             self._reject("refused by the streamer")
             return
+        if source != self._commander:
+            _log.info("joint_command commander: %s (was %s)", source, self._commander)
+            self._commander = source
+        self._commander_ns = now_ns
         self._last_cmd_stamp = stamp
         self._stats.commands_applied += 1
 

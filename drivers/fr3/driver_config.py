@@ -84,6 +84,8 @@ class DriverConfig:
                                 doc="readOnce→writeOnce compute time above which a cycle counts late")
     reconnect_backoff: float = param(0.1, lo=0.001, hi=10.0, unit="s",
                                      doc="wait between read attempts while the connection is down")
+    commander_timeout: float = param(0.5, lo=0.05, hi=10.0, unit="s",
+                                     doc="follow another joint_command publisher only after the current one is silent this long (robot time)")
     brake_timeout: float = param(2.0, lo=0.1, hi=10.0, unit="s",
                                  doc="on shutdown, brake for at most this long (robot time) before ending the motion")
 

@@ -17,3 +17,5 @@ string fault_text
 float32 control_command_success_rate   # libfranka RobotState, 0..1
 uint64 commands_received
 uint64 commands_rejected
+uint64 commands_foreign         # of the rejected: sent by another publisher than the commander
+string commander                # Zenoh source id ("<zid>/<eid>") of the publisher followed; "" before the first command

@@ -279,7 +279,7 @@ class ChaosProxy:
         self.clear(*streams)
         with self._lock:
             self._killed.discard(node)
-        self._push(0, "__alive__", node.encode(), zenoh.Encoding.ZENOH_BYTES)
+        self._push(0, "__alive__", node.encode(), (zenoh.Encoding.ZENOH_BYTES, None))
 
     # -- internals -----------------------------------------------------------------------
     def _callback(self, stream: str):
@@ -295,21 +295,22 @@ class ChaosProxy:
             out = [(0.0, payload)] if fault is None else _safe_apply(fault, payload)
             for delay, data in out:
                 if delay <= 0.0:
-                    self._forward(stream, route_pub, data, sample.encoding, now)
+                    self._forward(stream, route_pub, data, (sample.encoding, sample.source_info), now)
                 else:
-                    self._push(now + int(delay * 1e9), stream, data, sample.encoding)
+                    self._push(now + int(delay * 1e9), stream, data, (sample.encoding, sample.source_info))
         return on_sample
 
-    def _forward(self, stream: str, pub: zenoh.Publisher, data: bytes, enc: zenoh.Encoding, now: int) -> None:
-        pub.put(data, encoding=enc)
+    def _forward(self, stream: str, pub: zenoh.Publisher, data: bytes, meta: _Meta, now: int) -> None:
+        enc, source = meta  # the sender's source info travels on: the proxy is transparent
+        pub.put(data, encoding=enc, source_info=source)
         route = self._routes[stream]
         route.last_forward_ns = now
         if stream == "joint_command" and self._on_command is not None:
             self._on_command(data, now)
 
-    def _push(self, due_ns: int, stream: str, data: bytes, enc: zenoh.Encoding) -> None:
+    def _push(self, due_ns: int, stream: str, data: bytes, meta: _Meta) -> None:
         with self._wake:
-            heapq.heappush(self._heap, (due_ns, next(self._seq), stream, data, enc))
+            heapq.heappush(self._heap, (due_ns, next(self._seq), stream, data, meta))
             self._wake.notify()
 
     def _on_alive(self, sample: zenoh.Sample) -> None:
@@ -318,7 +319,7 @@ class ChaosProxy:
         except protocol.ProtocolError:
             return
         kind = "__alive__" if sample.kind == zenoh.SampleKind.PUT else "__gone__"
-        self._push(0, kind, node.encode(), zenoh.Encoding.ZENOH_BYTES)
+        self._push(0, kind, node.encode(), (zenoh.Encoding.ZENOH_BYTES, None))
 
     def _liveliness(self, kind: str, node: str) -> None:
         """Declare/undeclare the mirrored token (dispatcher thread, never a Zenoh callback)."""
@@ -341,11 +342,15 @@ class ChaosProxy:
                 if due > now:
                     self._wake.wait((due - now) * 1e-9)
                     continue
-                _, _, stream, data, enc = heapq.heappop(self._heap)
+                _, _, stream, data, meta = heapq.heappop(self._heap)
             if stream in ("__alive__", "__gone__"):
                 self._liveliness(stream, data.decode())
             else:
-                self._forward(stream, self._routes[stream].publisher, data, enc, time.time_ns())
+                self._forward(stream, self._routes[stream].publisher, data, meta, time.time_ns())
+
+
+_Meta = tuple[zenoh.Encoding, "zenoh.SourceInfo | None"]
+"""A sample's encoding and source info, kept with it while it waits in the proxy."""
 
 
 def _safe_apply(fault: Fault, payload: bytes) -> Out:

@@ -32,7 +32,7 @@ def pytest_terminal_summary(terminalreporter, exitstatus, config):
     for r in ROWS:
         if r.notes:
             terminalreporter.write(f"  {r.fault}: {'; '.join(r.notes)}\n")
-    if config.getoption("--runslow"):
+    if config.getoption("--runslow") and not config.option.keyword:  # the whole suite, not a -k subset
         stamp = datetime.now(timezone.utc).strftime("%Y-%m-%d %H:%M UTC")
         notes = "".join(f"- **{r.fault}**: {'; '.join(r.notes)}\n" for r in ROWS if r.notes)
         REPORT.write_text(

@@ -302,10 +302,8 @@ def test_malformed_burst_on_joint_states_does_not_mask_valid_ones(bench):
     _assert_rows(run, [run.evaluate(w) for w in run.windows])
 
 
-BUG_INTRUDER = ("nothing checks who publishes joint_command without access control: the FR3 driver "
-                "(drivers/fr3/driver.py _take_command) applies any in-limit command, and the runtime, "
-                "which never listens to joint_command nor compares the measured arm with what it "
-                "commanded, does not notice a second publisher")
+INTRUDER_DEADLINE_MS = 500.0
+"""The driver reports refused foreign commands in ArmStatus (10 Hz); the runtime faults on the next tick."""
 
 
 def _intrude(bench, run, q, duration_s: float, future_stamp: bool) -> int:
@@ -325,23 +323,20 @@ def _intrude(bench, run, q, duration_s: float, future_stamp: bool) -> int:
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason=BUG_INTRUDER)
 def test_second_publisher_on_joint_command_is_noticed(bench):
     """A stranger streams in-limit commands 0.1 rad away from the arm on the driver's
-    joint_command key at 100 Hz. What happens: the driver follows both streams (always within
-    the FR3 limits: its own ruckig streamer), so the arm is pulled between them; the runtime's
-    own commands stay valid and it reacts to nothing. What should happen: access control
-    (drivers/security.py) keeps the stranger out; without it, the runtime should fault on a
-    tracking error or on a joint_command it did not send."""
+    joint_command key at 100 Hz (behind the chaos proxy, so the runtime never sees them on its
+    own key). The driver follows one publisher at a time: it refuses the stranger's commands and
+    counts them in ArmStatus, and the runtime faults (foreign_command). Access control
+    (drivers/security.py) is what keeps a stranger off the key in the first place."""
     T = _node("test_second_publisher_on_joint_command_is_noticed")
     run = bench.scanning_run("intruder")
     try:
         q = run.monitor.arm[-1][1] + np.array([0.1, 0.0, 0.0, 0.0, 0.0, 0.0, 0.1])
         t0 = _intrude(bench, run, q, 1.5, future_stamp=False)
         run.observe("second publisher on joint_command (1.5 s at 100 Hz, 0.1 rad away)", t0, 0.3,
-                    expected="FAULT (foreign command / tracking error)",
-                    rules=("external_fault", "command_rejected_repeatedly"), deadline_ms=None, test=T,
-                    bug=BUG_INTRUDER)
+                    expected="FAULT (foreign_command)", rules=("foreign_command",),
+                    deadline_ms=INTRUDER_DEADLINE_MS, test=T)
     finally:
         run.abort()
     rows = [run.evaluate(w) for w in run.windows]
@@ -351,15 +346,15 @@ def test_second_publisher_on_joint_command_is_noticed(bench):
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason=BUG_INTRUDER)
 def test_future_stamped_foreign_command_is_noticed(tmp_path):
-    """One foreign command stamped an hour ahead: the FR3 driver then refuses every runtime
-    command as older than the last applied one, for as long as its motion runs (it outlives
-    runtime restarts; only a new motion resets it), and the arm brakes on the setpoint timeout.
-    The runtime keeps scanning as if commanding. Its own bench: the driver stays poisoned."""
+    """One foreign command stamped an hour ahead (it used to poison the driver's stamp order, so
+    that every later runtime command was refused as older). The driver refuses it as foreign
+    before looking at its stamp and reports it; the runtime faults (foreign_command). Its own
+    bench, so a poisoned driver could not spoil the other tests."""
     from bench import Bench
 
     T = _node("test_future_stamped_foreign_command_is_noticed")
+    (tmp_path / "own").mkdir()
     own = Bench(tmp_path / "own", port=7581)
     try:
         run = own.scanning_run("intruder_future")
@@ -367,9 +362,8 @@ def test_future_stamped_foreign_command_is_noticed(tmp_path):
             q = run.monitor.arm[-1][1]
             t0 = _intrude(own, run, q, 0.05, future_stamp=True)
             run.observe("one foreign joint_command stamped +1 h", t0, 1.0,
-                        expected="FAULT (commands refused by the driver)",
-                        rules=("external_fault", "command_rejected_repeatedly"), deadline_ms=None, test=T,
-                        bug=BUG_INTRUDER)
+                        expected="FAULT (foreign_command)", rules=("foreign_command",),
+                        deadline_ms=INTRUDER_DEADLINE_MS, test=T)
         finally:
             run.abort()
         rows = [run.evaluate(w) for w in run.windows]
