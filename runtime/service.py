@@ -277,6 +277,7 @@ class RuntimeService:
         self._first_command_ns: int | None = None
         self._T_goal: np.ndarray | None = None        # where the setpoint is heading, base
         self._waypoints: deque[_Waypoint] = deque()
+        self._retract_goal: np.ndarray | None = None  # (4, 4) T_base_tcp the retract heads for
         self._waypoint_since: int = 0
         self._ticks = 0
         self._status_every = max(1, int(round(cfg.control.rate_hz / cfg.recording.status_rate_hz)))
@@ -441,6 +442,7 @@ class RuntimeService:
         self.session.reset(self.workspace)
         self.gate.reset()
         self._termination = None
+        self._retract_goal = None
         self._scan_requested = True
         T_start = self._start_pose()
         T_pre = T_start.copy()
@@ -503,10 +505,16 @@ class RuntimeService:
         self._plan_retract()
 
     def _plan_retract(self) -> None:
-        q = self._q_meas if self._q_meas is not None else np.asarray(self.cfg.control.seed_q)
-        T_up = self.kin.fk(q, "tcp")
-        T_up[:3, 3] += self.T_base_world[:3, :3] @ np.array([0.0, 0.0, self.cfg.control.retract_height])
-        self._waypoints = deque([_Waypoint("cart", T_base_tcp=T_up)])
+        """Head for the retract goal: ``retract_height`` straight up (world) from where the
+        retract first began. A retract interrupted by a fault and reset resumes toward the same
+        goal; replanning from the current pose each time ratcheted the arm up by 4 cm per fault
+        until its wrist joints sat at their margins (seen in the soak)."""
+        if self._retract_goal is None:
+            q = self._q_meas if self._q_meas is not None else np.asarray(self.cfg.control.seed_q)
+            self._retract_goal = self.kin.fk(q, "tcp")
+            self._retract_goal[:3, 3] += self.T_base_world[:3, :3] @ np.array(
+                [0.0, 0.0, self.cfg.control.retract_height])
+        self._waypoints = deque([_Waypoint("cart", T_base_tcp=self._retract_goal)])
         self.setpoint.reset()
         self._waypoint_since = time.time_ns()
 
@@ -611,6 +619,7 @@ class RuntimeService:
                         self._worker_enabled.set()
                     else:
                         self.supervisor.scan.retracted()
+                        self._retract_goal = None
                         self.finished.set()
                     return None
                 wp = self._waypoints[0]

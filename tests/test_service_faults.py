@@ -392,6 +392,33 @@ def test_estop_brakes_at_once_while_moving(rig):
     rig.to_idle()
 
 
+def test_retract_resumes_toward_its_goal_after_a_fault_and_reset(rig):
+    """A fault while retracting and the reset that follows do not plan a new retract from where
+    the arm stopped: the goal stays retract_height above where the retract began."""
+    rig.to_scanning()
+    rig.query(KEYS.scan_stop)
+    wait_for(lambda: rig.status()["state"] == "retract", 10.0, "retract")
+    goal = rig.service._retract_goal.copy()
+    svc = rig.service
+    half_way = goal[2, 3] - 0.5 * svc.cfg.control.retract_height  # base z; the twin's base is level
+    wait_for(lambda: svc.kin.fk(svc._q_meas, "tcp")[2, 3] > half_way, 20.0, "half way up")
+    rig.estop(True)
+    wait_for(lambda: rig.status()["latched"], 5.0, "latched")
+    rig.estop(False)
+
+    def reset_accepted() -> bool:  # refused while the arm still brakes: ask again
+        if rig.status()["latched"]:
+            rig.query(KEYS.reset)
+            time.sleep(0.3)
+        return not rig.status()["latched"]
+    wait_for(reset_accepted, 10.0, "reset accepted")
+    if rig.status()["state"] == "retract":
+        np.testing.assert_allclose(rig.service._waypoints[0].T_base_tcp, goal, atol=1e-12)
+    wait_for(lambda: rig.status()["state"] == "idle", 40.0, "retract finished")
+    T_end = rig.service.kin.fk(rig.service._q_meas, "tcp")
+    assert np.linalg.norm(T_end[:3, 3] - goal[:3, 3]) < 2e-3  # it ended at the first goal, not above it
+
+
 def test_latched_fault_is_cleared_only_by_reset(rig):
     rig.to_idle()
     mark = rig.mark()
