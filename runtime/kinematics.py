@@ -165,12 +165,21 @@ class Kinematics:
         return pin.computeFrameJacobian(self.model, self.data, q, fid, pin.LOCAL_WORLD_ALIGNED).copy()
 
     def ik_step(self, q: np.ndarray, T_base_target: np.ndarray, damping: float = DEFAULT_DAMPING,
-                max_step: float = DEFAULT_MAX_STEP, frame: str = "tcp") -> np.ndarray:
+                max_step: float = DEFAULT_MAX_STEP, frame: str = "tcp",
+                bounds: tuple[np.ndarray, np.ndarray] | None = None,
+                rotation_weight: float = 1.0) -> np.ndarray:
         """One damped-least-squares step toward an SE(3) target.
 
         The error is ``e = log6(T_base_frame⁻¹ T_base_target)`` (6,) in the frame's own axes,
-        ``Δq = Jᵀ (J Jᵀ + λ² I)⁻¹ e`` with the LOCAL frame Jacobian, scaled down uniformly so
-        that ``max |Δq_i| <= max_step``, and ``q + Δq`` is clamped into the joint limits.
+        ``Δq = Jᵀ (J Jᵀ + λ² I)⁻¹ e`` with the LOCAL frame Jacobian (its rotation rows and error
+        scaled by ``rotation_weight``), scaled down uniformly so that ``max |Δq_i| <= max_step``,
+        and ``q + Δq`` is clamped into the joint limits.
+
+        With ``bounds``, a joint the step would carry outside them is fixed at its bound and the
+        step re-solved with the other joints and the error left (joint-limit clamping), so the
+        arm keeps moving the frame with the joints that can; a joint already outside may only
+        move back. A small ``rotation_weight`` then lets the orientation give way to the
+        position when the remaining joints cannot do both (the retract).
 
         Args:
             q: (7,) rad current joints.
@@ -178,9 +187,11 @@ class Kinematics:
             damping: λ (default 0.01, the paper's value).
             max_step: rad, bound on each joint's step.
             frame: as in :meth:`fk`.
+            bounds: ((7,), (7,)) rad joint range for the step, or None (the joint limits only).
+            rotation_weight: m per rad, weight of the rotation error against the position error.
 
         Returns:
-            q_next: (7,) rad, inside [q_min, q_max].
+            q_next: (7,) rad, inside [q_min, q_max] (and ``bounds``, or no further outside).
         """
         q = _vector("q", q, 7)
         T = _transform("T_base_target", T_base_target)
@@ -188,16 +199,37 @@ class Kinematics:
         if not np.isfinite(damping) or damping < 0.0:
             raise ValueError(f"damping must be finite and >= 0, got {damping}")
         max_step = _positive("max_step", max_step)
+        w = _positive("rotation_weight", rotation_weight)
         fid = self._fid(frame)
         pin.forwardKinematics(self.model, self.data, q)
         current = pin.updateFramePlacement(self.model, self.data, fid)
-        err = pin.log6(current.actInv(pin.SE3(T))).vector
-        J = pin.computeFrameJacobian(self.model, self.data, q, fid, pin.LOCAL)
-        dq = J.T @ np.linalg.solve(J @ J.T + damping * damping * np.eye(6), err)
-        biggest = np.abs(dq).max()
-        if biggest > max_step:
-            dq *= max_step / biggest
-        return np.clip(q + dq, self.q_min, self.q_max)
+        S = np.array([1.0, 1.0, 1.0, w, w, w])
+        err = S * pin.log6(current.actInv(pin.SE3(T))).vector
+        J = S[:, None] * pin.computeFrameJacobian(self.model, self.data, q, fid, pin.LOCAL)
+        if bounds is None:
+            dq = J.T @ np.linalg.solve(J @ J.T + damping * damping * np.eye(6), err)
+            biggest = np.abs(dq).max()
+            if biggest > max_step:
+                dq *= max_step / biggest
+            return np.clip(q + dq, self.q_min, self.q_max)
+        lo = np.maximum(_vector("bounds[0]", bounds[0], 7), self.q_min)
+        hi = np.minimum(_vector("bounds[1]", bounds[1], 7), self.q_max)
+        step_lo, step_hi = np.minimum(lo - q, 0.0), np.maximum(hi - q, 0.0)  # allowed Δq range
+        dq, free = np.zeros(7), np.ones(7, dtype=bool)
+        while free.any():
+            Jf = J[:, free]
+            trial = dq.copy()
+            trial[free] = Jf.T @ np.linalg.solve(Jf @ Jf.T + damping * damping * np.eye(6), err - J @ dq)
+            biggest = np.abs(trial).max()
+            if biggest > max_step:
+                trial *= max_step / biggest
+            out = free & ((trial < step_lo) | (trial > step_hi))
+            if not out.any():
+                dq = trial
+                break
+            dq[out] = np.clip(trial[out], step_lo[out], step_hi[out])  # fixed at the bound
+            free &= ~out
+        return np.clip(q + np.clip(dq, step_lo, step_hi), self.q_min, self.q_max)
 
     def pose_error(self, q: np.ndarray, T_base_target: np.ndarray, frame: str = "tcp") -> np.ndarray:
         """(2,) [‖p_target − p‖ (m), rotation angle of R_frameᵀ R_target (rad)] at ``q``."""

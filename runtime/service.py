@@ -79,6 +79,8 @@ _RULE_CODES = {
     Rule.ACTION_NONFINITE: 9, Rule.ACTION_RANGE: 9, Rule.TARGET_INVALID: 9, Rule.CONTACT: 10,
     Rule.ESTOP: 11, Rule.EXTERNAL_FAULT: 12, Rule.FOREIGN_COMMAND: 14,
 }
+RETRACT_ROTATION_WEIGHT = 0.01
+"""m per rad: a retract's IK weighs 1 rad of orientation error like 1 cm of position error."""
 _COMMANDER_SETTLE_NS = 200_000_000
 """An ArmStatus stamped this long after the runtime's first command must name it as commander."""
 _FOREIGN_HOLD_NS = 1_000_000_000
@@ -145,11 +147,13 @@ class _LeashedSetpoint:
     Args:
         kin: FK / Jacobian / IK. tcp: the supervisor's TCP caps (with the fraction and leash).
         dt: s, the control period. damping, max_step: the DLS step's λ and bound (rad).
+        margin: rad, the follower's joint margin: a retract's IK step keeps joints inside it.
     """
 
     def __init__(self, kin: Kinematics, tcp: TcpSafetyConfig, dt: float, damping: float,
-                 max_step: float) -> None:
+                 max_step: float, margin: float) -> None:
         self.kin = kin
+        self._bounds = (kin.q_min + margin, kin.q_max - margin)
         self._step = tcp.setpoint_speed_fraction * tcp.speed_max * dt            # m per tick
         self._rstep = tcp.setpoint_speed_fraction * tcp.angular_speed_max * dt   # rad per tick
         self._leash = tcp.setpoint_leash_ticks
@@ -165,9 +169,14 @@ class _LeashedSetpoint:
         """Does the command trail the setpoint by more than the leash (dp m, dr rad)?"""
         return dp > self._leash * self._step or dr > self._leash * self._rstep
 
-    def cartesian(self, q_cmd: np.ndarray, T_goal: np.ndarray) -> np.ndarray:
+    def cartesian(self, q_cmd: np.ndarray, T_goal: np.ndarray, retract: bool = False) -> np.ndarray:
         """The follower's joint target (7,) rad toward ``T_goal`` (4, 4) in base, from the
-        commanded joints ``q_cmd`` (7,) rad."""
+        commanded joints ``q_cmd`` (7,) rad.
+
+        ``retract``: getting the scanner away is what counts, so the IK step fixes joints that
+        meet the follower's margin and re-solves with the others, position first
+        (:data:`RETRACT_ROTATION_WEIGHT`); otherwise the arm stopped short of the goal whenever
+        the scan had left two wrist joints at their margins (seen in the soak)."""
         T_cmd = self.kin.fk(q_cmd, "tcp")
         if self._T_sp is None:
             self._T_sp = T_cmd
@@ -182,6 +191,9 @@ class _LeashedSetpoint:
             th = float(np.linalg.norm(w))
             T[:3, :3] = sp[:3, :3] @ so3_exp(w if th <= self._rstep else w * (self._rstep / th))
             self._T_sp = T
+        if retract:
+            return self.kin.ik_step(q_cmd, self._T_sp, damping=self._damping, max_step=self._max_step,
+                                    bounds=self._bounds, rotation_weight=RETRACT_ROTATION_WEIGHT)
         return self.kin.ik_step(q_cmd, self._T_sp, damping=self._damping, max_step=self._max_step)
 
     def joint(self, q_cmd: np.ndarray, q_goal: np.ndarray) -> np.ndarray:
@@ -235,7 +247,8 @@ class RuntimeService:
                                      follower_acceleration=self.trajectory.follower.ddq_max,
                                      tcp_position=lambda q: kinematics.fk(q, "tcp")[:3, 3])
         self.setpoint = _LeashedSetpoint(kinematics, cfg.safety.tcp, self.dt,
-                                         cfg.control.ik_damping, cfg.control.ik_max_step)
+                                         cfg.control.ik_damping, cfg.control.ik_max_step,
+                                         cfg.trajectory.position_margin)
         corrector = PoseCorrector(cfg.registration) if cfg.registration.enabled else None
         self.session = ScanSession(policy, kinematics, cfg.session, self.T_world_base, corrector)
         self.gate = DecisionGate(cfg.gate)
@@ -598,6 +611,8 @@ class RuntimeService:
         T = self.kin.fk(self._q_meas, "tcp")
         dp = float(np.linalg.norm(T[:3, 3] - wp.T_base_tcp[:3, 3]))
         dr = float(np.linalg.norm(so3_log(T[:3, :3].T @ wp.T_base_tcp[:3, :3])))
+        if self.supervisor.scan.state is ScanState.RETRACT:  # away from the jaw is what counts
+            return dp < self.cfg.control.reach_pos_tol
         return dp < self.cfg.control.reach_pos_tol and dr < self.cfg.control.reach_rot_tol
 
     def _joint_target(self, now_ns: int) -> np.ndarray | None:
@@ -631,7 +646,7 @@ class RuntimeService:
             q_cmd = self.trajectory.follower.state.q
             if wp.kind == "joint":
                 return self.setpoint.joint(q_cmd, wp.q)
-            return self.setpoint.cartesian(q_cmd, wp.T_base_tcp)
+            return self.setpoint.cartesian(q_cmd, wp.T_base_tcp, retract=state is ScanState.RETRACT)
         if state is ScanState.SCANNING:
             got = self._target_slot.get()
             if got[1] is not None:

@@ -123,6 +123,10 @@ def test_command_stream_is_followed_smoothly_within_rate_limits():
         assert _wait(lambda: (pub.put(p.joint_state(time.time_ns(), Q0, np.zeros(7))),
                               driver.stats.commands_applied > 0)[1])
         _stream(pub, ramp, 1.5, speed)
+        # a loaded host may have paused the stream past the setpoint timeout (the streamer then
+        # brakes and resumes): keep the goal coming until the arm has settled on it
+        assert _wait(lambda: (pub.put(p.joint_state(time.time_ns(), goal, np.zeros(7))),
+                              np.abs(robot.writes[-1] - goal).max() < 1e-9)[1], 5.0)
         stats, writes = driver.stats, robot.writes
         assert not driver.fault_latched, driver.fault_text
     assert stats.commands_applied >= 50 and stats.commands_rejected == 0

@@ -124,3 +124,32 @@ def test_error_names_the_argument(kin):
         kin.ik_step(Q_SCAN, np.full((4, 4), np.inf))
     with pytest.raises(ValueError, match="q0"):
         kin.solve_ik(np.full(7, np.nan), np.eye(4))
+
+
+def test_bounded_ik_step_fixes_joints_at_their_bounds_and_moves_with_the_others(kin):
+    """Joints 6 and 7 start at their bounds: every bounded step stays inside, and position-first
+    steps (small rotation weight) still carry the TCP 2 cm up; clipping a plain step does not."""
+    lo, hi = L.Q_MIN + 0.06, L.Q_MAX - 0.06
+    q0 = np.array([0.43743, 1.22619, -0.60358, -0.47075, -0.05373, lo[5], lo[6]])
+    T = kin.fk(q0)
+    T[:3, 3] += [0.0, 0.0, 0.02]
+    qa, qb = q0.copy(), q0.copy()
+    for _ in range(400):
+        qa = np.clip(kin.ik_step(qa, T), lo, hi)
+        qb = kin.ik_step(qb, T, bounds=(lo, hi), rotation_weight=0.01)
+        assert np.all(qb >= lo - 1e-12) and np.all(qb <= hi + 1e-12)
+    assert kin.pose_error(qb, T)[0] < 1e-4
+    assert kin.pose_error(qa, T)[0] > 1e-3
+
+
+def test_bounded_ik_step_never_moves_a_joint_further_out(kin):
+    q = np.array([0.0, -0.3, 0.0, -2.2, 0.0, 2.0, 0.785])
+    lo, hi = (L.Q_MIN + 0.06).copy(), L.Q_MAX - 0.06
+    lo[5] = q[5] + 0.02  # joint 6 starts below its bound
+    T = kin.fk(q)
+    T[:3, 3] += [0.0, 0.0, 0.04]
+    for _ in range(100):
+        q_next = kin.ik_step(q, T, bounds=(lo, hi))
+        assert q_next[5] >= q[5] - 1e-12
+        q = q_next
+

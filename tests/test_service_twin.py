@@ -247,7 +247,7 @@ class Lockstep:
             self.sup.scan.approached()
             self.sup.set_workspace(workspace)
         self.setpoint = _LeashedSetpoint(self.kin, TWIN_CFG.safety.tcp, DT, TWIN_CFG.control.ik_damping,
-                                         TWIN_CFG.control.ik_max_step)
+                                         TWIN_CFG.control.ik_max_step, TWIN_CFG.trajectory.position_margin)
         self.now, self.q_meas = 0, READY_Q.copy()
         self.decisions: list = []
         self.speeds: list[tuple[float, float]] = []   # proposals' TCP (m/s, rad/s)
@@ -319,7 +319,8 @@ def test_setpoint_waits_for_a_command_that_does_not_follow():
     IK target stays near the command instead of running off along the line."""
     kin = Kinematics()
     tcp = TWIN_CFG.safety.tcp
-    sp = _LeashedSetpoint(kin, tcp, DT, TWIN_CFG.control.ik_damping, TWIN_CFG.control.ik_max_step)
+    sp = _LeashedSetpoint(kin, tcp, DT, TWIN_CFG.control.ik_damping, TWIN_CFG.control.ik_max_step,
+                          TWIN_CFG.trajectory.position_margin)
     T_goal = kin.fk(READY_Q, "tcp")
     T_goal[:3, 3] += [0.1, 0.0, 0.0]
     leash = tcp.setpoint_leash_ticks * tcp.setpoint_speed_fraction * tcp.speed_max * DT
@@ -328,3 +329,25 @@ def test_setpoint_waits_for_a_command_that_does_not_follow():
              for _ in range(200)]
     assert max(ahead) <= leash + tcp.setpoint_speed_fraction * tcp.speed_max * DT + 1e-4
     assert ahead[-1] == pytest.approx(ahead[-2])   # waiting, not creeping
+
+
+def test_retract_reaches_its_goal_with_two_wrist_joints_at_their_margins_in_lockstep():
+    """The arm the soak left in RETRACT: joints 6 and 7 at the follower's 0.06 rad margin. The
+    retract's IK fixes them and moves the TCP up with the others (position first): it arrives,
+    inside the TCP caps and without a hold. A plain DLS step stopped 6 mm short of it."""
+    rig = Lockstep(ScanState.APPROACH)
+    rig.sup.scan.approached()
+    rig.sup.scan.finished("horizon")
+    rig.sup.scan.retract()
+    q0 = np.array([0.43743, 1.22619, -0.60358, -0.47075, -0.05373, 0.6045, -2.9559])  # recorded
+    rig.q_meas = q0.copy()
+    rig.traj.follower.reset(q0, np.zeros(7), np.zeros(7))
+    rig.sup._last = None
+    rig.tick(None)
+    T = rig.kin.fk(q0, "tcp")
+    T[:3, 3] += [0.0, 0.0, 0.02]
+    for _ in range(800):
+        rig.tick(lambda q: rig.setpoint.cartesian(q, T, retract=True))
+    assert np.linalg.norm(rig.kin.fk(rig.traj.state.q, "tcp")[:3, 3] - T[:3, 3]) < TWIN_CFG.control.reach_pos_tol
+    assert not rig.held(), rig.held()[:3]
+    assert np.array(rig.speeds)[:, 0].max() <= TWIN_CFG.safety.tcp.speed_max
