@@ -521,12 +521,17 @@ class RuntimeService:
         """Head for the retract goal: ``retract_height`` straight up (world) from where the
         retract first began. A retract interrupted by a fault and reset resumes toward the same
         goal; replanning from the current pose each time ratcheted the arm up by 4 cm per fault
-        until its wrist joints sat at their margins (seen in the soak)."""
+        until its wrist joints sat at their margins (seen in the soak). An arm that is already
+        higher than the goal (moved away by hand while faulted) stays where it is: a retract
+        never moves back down toward the jaw."""
+        q = self._q_meas if self._q_meas is not None else np.asarray(self.cfg.control.seed_q)
+        T_now = self.kin.fk(q, "tcp")
+        up = self.T_base_world[:3, :3] @ np.array([0.0, 0.0, 1.0])  # world up, in base axes
         if self._retract_goal is None:
-            q = self._q_meas if self._q_meas is not None else np.asarray(self.cfg.control.seed_q)
-            self._retract_goal = self.kin.fk(q, "tcp")
-            self._retract_goal[:3, 3] += self.T_base_world[:3, :3] @ np.array(
-                [0.0, 0.0, self.cfg.control.retract_height])
+            self._retract_goal = T_now.copy()
+            self._retract_goal[:3, 3] += self.cfg.control.retract_height * up
+        elif float(up @ T_now[:3, 3]) >= float(up @ self._retract_goal[:3, 3]) - self.cfg.control.reach_pos_tol:
+            self._retract_goal = T_now
         self._waypoints = deque([_Waypoint("cart", T_base_tcp=self._retract_goal)])
         self.setpoint.reset()
         self._waypoint_since = time.time_ns()

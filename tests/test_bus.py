@@ -56,7 +56,9 @@ def test_two_sessions_exchange_joint_states(pair):
     a, b = pair
     ring = bus.RingBuffer(100)
     bus.subscribe(a, KEYS.joint_states, p.JOINT_STATE, ring.put)
-    pub = bus.Publisher(b, KEYS.joint_states, p.JOINT_STATE)
+    # block: every one of the 20 must arrive, even when a loaded host lets the send queue fill
+    # (the default DROP would rightly shed samples then)
+    pub = bus.Publisher(b, KEYS.joint_states, p.JOINT_STATE, block=True)
     rng = np.random.default_rng(0)
     sent = [p.joint_state(1000 + i, rng.uniform(-1, 1, 7), rng.uniform(-1, 1, 7)) for i in range(20)]
     got = _publish_until_received(pub, p.joint_state(1, np.zeros(7), np.zeros(7)), sent, ring)

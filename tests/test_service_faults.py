@@ -419,6 +419,31 @@ def test_retract_resumes_toward_its_goal_after_a_fault_and_reset(rig):
     assert np.linalg.norm(T_end[:3, 3] - goal[:3, 3]) < 2e-3  # it ended at the first goal, not above it
 
 
+def test_retract_never_moves_back_down_toward_the_jaw(rig):
+    """An arm already above its retract goal when the reset comes (moved away while faulted;
+    here the goal is put 5 cm below it) finishes the retract where it is."""
+    rig.to_scanning()
+    rig.query(KEYS.scan_stop)
+    wait_for(lambda: rig.status()["state"] == "retract", 10.0, "retract")
+    rig.estop(True)
+    wait_for(lambda: rig.status()["latched"], 5.0, "latched")
+    rig.estop(False)
+    svc = rig.service
+    wait_for(lambda: not svc.supervisor.last_command.dq.any(), 5.0, "braked to rest")
+    z0 = svc.kin.fk(svc._q_meas, "tcp")[2, 3]
+    svc._retract_goal = svc.kin.fk(svc._q_meas, "tcp")
+    svc._retract_goal[2, 3] -= 0.05
+
+    def reset_accepted() -> bool:
+        if rig.status()["latched"]:
+            rig.query(KEYS.reset)
+            time.sleep(0.3)
+        return not rig.status()["latched"]
+    wait_for(reset_accepted, 10.0, "reset accepted")
+    wait_for(lambda: rig.status()["state"] == "idle", 20.0, "retract finished")
+    assert svc.kin.fk(svc._q_meas, "tcp")[2, 3] > z0 - 2e-3
+
+
 def test_latched_fault_is_cleared_only_by_reset(rig):
     rig.to_idle()
     mark = rig.mark()
