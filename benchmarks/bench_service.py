@@ -9,8 +9,8 @@ scan through the ``scan/stop`` query, and prints the timing report from its
 ``runtime_summary.json``: control-tick lateness (release → start) and its OS/GIL wake-up share,
 period jitter, tick cost, overruns and ticks later than 2 ms, the perception-policy step and the
 depth-frame-to-command latency (median, p95, p99). Beside the tick lateness it prints the host's
-floor over the same seconds: ``host_jitter.py``, a bare 100 Hz sleeper in its own process at the
-same scheduling priority, which no periodic loop on this host can beat. The numbers cover the whole run (approach,
+floor, measured while the scan runs: ``host_jitter.py``, a bare 100 Hz sleeper in its own process
+at the same scheduling priority, which no periodic loop on this host can beat. The numbers cover the whole run (approach,
 scan, retract). The paper reports none of these (it runs in simulation lockstep), so no figure is
 printed beside them. The host's load average is printed too: on a shared machine, compare runs
 made at similar load. The joint-state staleness limits are twin.toml's 0.2 / 0.5 s (a shared host
@@ -124,7 +124,7 @@ def main(argv: list[str] | None = None) -> int:
     print(row("tick lateness", c["lateness"]))
     if host is not None:
         print(row("host floor: bare sleeper", host["lateness"]) +
-              f"  (later than 2 ms: {host['late_over_2ms']} of {host['wakeups']}; same seconds, own process)")
+              f"  (later than 2 ms: {host['late_over_2ms']} of {host['wakeups']}; during the scan, own process)")
     print(row("  of which timer wake-up", c["wake"]))
     print(row("period jitter |dT - 10 ms|", c["jitter"]))
     print(row("tick cost", c["duration"]))

@@ -7,7 +7,7 @@ One thread sleeps to absolute deadlines every ``--period`` and records how late 
 (wake-up − deadline). No Python work happens between wake-ups, so what this measures is the
 floor that the operating system (and, on a virtual machine, the hypervisor) sets for any periodic
 loop on this host: the runtime's control tick cannot be more punctual than this.
-``bench_service.py`` runs it beside the service, over the same seconds, so the two can be read
+``bench_service.py`` runs it beside the service while the scan runs, so the two can be read
 side by side. Prints median, p95, p99, max lateness (ms) and the count of wake-ups later than
 2 ms; ``--json`` prints the same as one JSON object.
 """
