@@ -392,26 +392,38 @@ def test_estop_brakes_at_once_while_moving(rig):
     rig.to_idle()
 
 
-def test_retract_resumes_toward_its_goal_after_a_fault_and_reset(rig):
-    """A fault while retracting and the reset that follows do not plan a new retract from where
-    the arm stopped: the goal stays retract_height above where the retract began."""
+def _estop_while_retracting(rig, rise_m: float) -> np.ndarray:
+    """Stop a scan, let the retract carry the TCP ``rise_m`` up, e-stop it, release the e-stop and
+    wait for the brake to end. Returns the retract goal (4, 4) planned when the retract began."""
     rig.to_scanning()
     rig.query(KEYS.scan_stop)
     wait_for(lambda: rig.status()["state"] == "retract", 10.0, "retract")
-    goal = rig.service._retract_goal.copy()
     svc = rig.service
-    half_way = goal[2, 3] - 0.5 * svc.cfg.control.retract_height  # base z; the twin's base is level
-    wait_for(lambda: svc.kin.fk(svc._q_meas, "tcp")[2, 3] > half_way, 20.0, "half way up")
+    goal = svc._retract_goal.copy()
+    start_z = goal[2, 3] - svc.cfg.control.retract_height  # base z; the twin's base is level
+    wait_for(lambda: svc.kin.fk(svc._q_meas, "tcp")[2, 3] > start_z + rise_m, 20.0, "rising")
     rig.estop(True)
     wait_for(lambda: rig.status()["latched"], 5.0, "latched")
     rig.estop(False)
+    wait_for(lambda: not svc.supervisor.last_command.dq.any(), 5.0, "braked to rest")
+    return goal
 
-    def reset_accepted() -> bool:  # refused while the arm still brakes: ask again
+
+def _reset_until_accepted(rig) -> None:
+    """Reset, again every 0.3 s while it is refused (the brake's last ticks), for up to 10 s."""
+    def accepted() -> bool:
         if rig.status()["latched"]:
             rig.query(KEYS.reset)
             time.sleep(0.3)
         return not rig.status()["latched"]
-    wait_for(reset_accepted, 10.0, "reset accepted")
+    wait_for(accepted, 10.0, "reset accepted")
+
+
+def test_retract_resumes_toward_its_goal_after_a_fault_and_reset(rig):
+    """A fault while retracting and the reset that follows do not plan a new retract from where
+    the arm stopped: the goal stays retract_height above where the retract began."""
+    goal = _estop_while_retracting(rig, rise_m=0.02)
+    _reset_until_accepted(rig)
     if rig.status()["state"] == "retract":
         np.testing.assert_allclose(rig.service._waypoints[0].T_base_tcp, goal, atol=1e-12)
     wait_for(lambda: rig.status()["state"] == "idle", 40.0, "retract finished")
@@ -422,24 +434,12 @@ def test_retract_resumes_toward_its_goal_after_a_fault_and_reset(rig):
 def test_retract_never_moves_back_down_toward_the_jaw(rig):
     """An arm already above its retract goal when the reset comes (moved away while faulted;
     here the goal is put 5 cm below it) finishes the retract where it is."""
-    rig.to_scanning()
-    rig.query(KEYS.scan_stop)
-    wait_for(lambda: rig.status()["state"] == "retract", 10.0, "retract")
-    rig.estop(True)
-    wait_for(lambda: rig.status()["latched"], 5.0, "latched")
-    rig.estop(False)
+    _estop_while_retracting(rig, rise_m=0.0)
     svc = rig.service
-    wait_for(lambda: not svc.supervisor.last_command.dq.any(), 5.0, "braked to rest")
     z0 = svc.kin.fk(svc._q_meas, "tcp")[2, 3]
     svc._retract_goal = svc.kin.fk(svc._q_meas, "tcp")
     svc._retract_goal[2, 3] -= 0.05
-
-    def reset_accepted() -> bool:
-        if rig.status()["latched"]:
-            rig.query(KEYS.reset)
-            time.sleep(0.3)
-        return not rig.status()["latched"]
-    wait_for(reset_accepted, 10.0, "reset accepted")
+    _reset_until_accepted(rig)
     wait_for(lambda: rig.status()["state"] == "idle", 20.0, "retract finished")
     assert svc.kin.fk(svc._q_meas, "tcp")[2, 3] > z0 - 2e-3
 
