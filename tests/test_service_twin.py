@@ -74,18 +74,36 @@ def twin_scan() -> TwinScan:
 
     with bus.open_session(listen=[bus.endpoint(port)]) as session:
         sub = bus.subscribe(session, keys.joint_command, protocol.JOINT_STATE, on_command)
-        proc = subprocess.run(
-            [sys.executable, "-m", "oralscan.runtime.cli", "--robot", "twin", "--once", "--horizon",
-             str(HORIZON), "--config", str(cfg), "--runs", str(root), "--connect", bus.endpoint(port),
-             "--quiet"],
-            capture_output=True, text=True, timeout=240, env={**os.environ, "PYTHONUNBUFFERED": "1"})
+        with subprocess.Popen(
+                [sys.executable, "-m", "oralscan.runtime.cli", "--robot", "twin", "--once", "--horizon",
+                 str(HORIZON), "--config", str(cfg), "--runs", str(root), "--connect", bus.endpoint(port),
+                 "--quiet"],
+                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                env={**os.environ, "PYTHONUNBUFFERED": "1"}) as proc:
+            _refused_start_while_scanning(session, keys, proc)
+            out, err = proc.communicate(timeout=240)
         time.sleep(0.2)
         sub.undeclare()
     run_dirs = [p for p in root.iterdir() if p.is_dir()]
     assert len(run_dirs) == 1, (proc.stdout, proc.stderr)
     with lock:
         live = tuple(commands)
-    return TwinScan(proc.returncode, proc.stdout + proc.stderr, run_dirs[0], live)
+    return TwinScan(proc.returncode, out + err, run_dirs[0], live)
+
+
+def _refused_start_while_scanning(session, keys: Keys, proc: subprocess.Popen) -> None:
+    """Once the runtime scans, send it a ``scan/start``: it refuses (not idle) and records the
+    refusal as a safety event, so the recording holds that topic however smooth the scan was."""
+    deadline = time.monotonic() + 180.0
+    while proc.poll() is None and time.monotonic() < deadline:
+        try:
+            replies = bus.request(session, keys.status_query, protocol.RUNTIME_STATUS, timeout_s=1.0)
+        except protocol.ProtocolError:
+            replies = []
+        if replies and int(replies[0].state) == 2:  # SCANNING
+            bus.request(session, keys.scan_start, protocol.RUNTIME_STATUS, timeout_s=2.0)
+            return
+        time.sleep(0.2)
 
 
 def _within_limits(q: np.ndarray, dq: np.ndarray, vtol: float = 1e-3) -> list[str]:
