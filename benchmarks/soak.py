@@ -112,6 +112,18 @@ class Observer:
             s.undeclare()
 
 
+def _terminate(proc: subprocess.Popen, timeout_s: float) -> None:
+    """SIGTERM (a clean stop: the runtime finalizes its recording), SIGKILL after ``timeout_s``."""
+    if proc.poll() is not None:
+        return
+    proc.send_signal(signal.SIGTERM)
+    try:
+        proc.wait(timeout=timeout_s)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.wait()
+
+
 def _die_with_parent() -> None:
     """In a child before exec: SIGTERM when this script dies, so no twin or runtime is orphaned
     on the router's port (Linux PR_SET_PDEATHSIG)."""
@@ -225,8 +237,7 @@ def main() -> int:
             if t_fault is not None and time.monotonic() - t_fault > STUCK_S:
                 # resets refused all along (the scanner stays in contact with the jaw): the
                 # operator would free it by hand; here a fresh twin starts at the ready pose
-                twin.send_signal(signal.SIGTERM)
-                twin.wait(timeout=30)
+                _terminate(twin, 30.0)
                 twin = start_twin()
                 if twin is None:
                     break
@@ -265,22 +276,11 @@ def main() -> int:
                       flush=True)
             time.sleep(0.2)
     finally:
-        if runtime.poll() is None:
-            runtime.send_signal(signal.SIGTERM)
-            try:
-                runtime.wait(timeout=30)
-            except subprocess.TimeoutExpired:
-                runtime.kill()
-                runtime.wait()
+        _terminate(runtime, 30.0)
         obs.close()
         watcher.close()
         if twin is not None:
-            twin.send_signal(signal.SIGTERM)
-            try:
-                twin.wait(timeout=15)
-            except subprocess.TimeoutExpired:
-                twin.kill()
-                twin.wait()
+            _terminate(twin, 15.0)
         hub.close()
         for f in logs:
             f.close()

@@ -32,7 +32,7 @@ session and a recording alike):
   coloured by per-tooth coverage while the twin publishes it, else by observation density, plus
   float fields ``density`` and ``coverage``), ``voxels`` (foxglove.SceneUpdate cubes from the
   newest ``MemoryVoxels``: ``occupied`` grey, ``frontier`` orange — unknown voxels with a free
-  6-neighbour, :func:`oralscan.runtime.view_scene.frontier_mask`; at most ``max_voxels`` cubes of
+  6-neighbour, :func:`oralscan.runtime.memory.frontier_mask`; at most ``max_voxels`` cubes of
   each kind, evenly subsampled beyond; nothing is drawn before the first MemoryVoxels arrives),
   ``status`` (JSON: state, termination, fault and the last safety event as text) and ``coverage``
   (JSON: per-tooth coverage as numbers that plot).

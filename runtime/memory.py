@@ -45,10 +45,26 @@ from oralscan.drivers.config import ConfigError, param
 from oralscan.runtime.observation import DEPTH_MAX, DEPTH_MIN, check_depth, check_intrinsics
 from oralscan.runtime.workspace import WorkspaceConfig
 
-__all__ = ["UNKNOWN", "FREE", "OCCUPIED", "MemoryConfig", "UpdateStats", "TriStateMemory"]
+__all__ = ["UNKNOWN", "FREE", "OCCUPIED", "MemoryConfig", "UpdateStats", "TriStateMemory", "frontier_mask"]
 
 UNKNOWN, FREE, OCCUPIED = 0, 1, 2
 """Voxel states; also the channel index of each state in the one-hot tensor."""
+
+
+def frontier_mask(states: np.ndarray) -> np.ndarray:
+    """(nx, ny, nz) bool: the frontier of voxel states (nx, ny, nz) uint8: unknown voxels with a
+    free 6-neighbour, the boundary of the explored volume (the volumetric and frontier NBV
+    baselines' candidates, the operator view's frontier cubes)."""
+    states = np.asarray(states)
+    free = states == FREE
+    near = np.zeros_like(free)
+    near[1:] |= free[:-1]
+    near[:-1] |= free[1:]
+    near[:, 1:] |= free[:, :-1]
+    near[:, :-1] |= free[:, 1:]
+    near[:, :, 1:] |= free[:, :, :-1]
+    near[:, :, :-1] |= free[:, :, 1:]
+    return near & (states == UNKNOWN)
 
 _FLOOR_OFFSET = 1048576.0  # fine cells (2**20); see TriStateMemory.update
 _MAX_REACH = 100.0  # m; a camera farther from the grid is a bad pose (and would overflow the cell maths)

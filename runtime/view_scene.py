@@ -6,13 +6,13 @@ runtime's perception worker uses :func:`memory_voxel_indices` for its ``MemoryVo
 
 - :func:`frustum_segments`: the scanner's viewing frustum between the near and far working
   distances, as line segments in the ``scanner`` optical frame (z along the view, x right, y down).
-- :func:`frontier_mask` / :func:`memory_voxel_indices`: the memory's *occupied* and *frontier*
+- :func:`memory_voxel_indices` (with :func:`oralscan.runtime.memory.frontier_mask`): the memory's *occupied* and *frontier*
   voxels from its voxel states (``TriStateMemory.states()``). The paper says "the boundary between
   occupied and unknown regions implicitly encodes the unexplored frontiers" and
   ``runtime/memory.py`` defines no frontier set of its own, so the frontier here is the boundary
   of the explored free space: **unknown voxels with a free 6-neighbour** — space next to what the
   scanner has seen through that no line of sight has reached yet (the same set as the
-  volumetric NBV baseline's ``observable_unknown``). Unknown voxels that border only occupied
+  volumetric NBV baseline's candidates). Unknown voxels that border only occupied
   ones (inside the teeth, behind every scanned surface) never become known, so they are not
   frontier.
 - :func:`evenly`: an even subsample of a voxel list, to cap the cubes the view draws.
@@ -27,10 +27,10 @@ from __future__ import annotations
 
 import numpy as np
 
-from oralscan.runtime.memory import FREE, OCCUPIED, UNKNOWN
+from oralscan.runtime.memory import OCCUPIED, frontier_mask
 from oralscan.runtime.workspace import WorkspaceConfig
 
-__all__ = ["frustum_segments", "frontier_mask", "memory_voxel_indices", "evenly", "voxel_indices",
+__all__ = ["frustum_segments", "memory_voxel_indices", "evenly", "voxel_indices",
            "point_density", "nearest_tooth_coverage", "colour_ramp", "NO_VALUE_RGBA"]
 
 NO_VALUE_RGBA = (150, 150, 150, 255)
@@ -74,20 +74,6 @@ def voxel_indices(points: np.ndarray, ws: WorkspaceConfig) -> tuple[np.ndarray, 
     ijk = np.floor((P - ws.grid_origin) / ws.voxel_size).astype(np.int64)
     inside = np.all((ijk >= 0) & (ijk < np.asarray(ws.grid_shape)), axis=1)
     return ijk, inside
-
-
-def frontier_mask(states: np.ndarray) -> np.ndarray:
-    """(nx, ny, nz) bool: the frontier of voxel states (nx, ny, nz) uint8 (UNKNOWN / FREE /
-    OCCUPIED): unknown voxels with a free 6-neighbour (module docstring)."""
-    free = np.asarray(states) == FREE
-    near = np.zeros_like(free)
-    near[1:] |= free[:-1]
-    near[:-1] |= free[1:]
-    near[:, 1:] |= free[:, :-1]
-    near[:, :-1] |= free[:, 1:]
-    near[:, :, 1:] |= free[:, :, :-1]
-    near[:, :, :-1] |= free[:, :, 1:]
-    return near & (np.asarray(states) == UNKNOWN)
 
 
 def memory_voxel_indices(states: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

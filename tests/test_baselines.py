@@ -6,7 +6,7 @@ import pytest
 from oralscan.policy_models.baselines import (DenseSweepPolicy, FrontierNBVPolicy, HoldPolicy, ViewFilter,
                                               ViewFilterConfig, VolumetricNBVPolicy, relative_action)
 from oralscan.policy_models.baselines.nbv_frontier import frontier_seeds
-from oralscan.policy_models.baselines.nbv_volumetric import observable_unknown
+from oralscan.runtime.memory import frontier_mask
 from oralscan.policy_models.baselines.view_filter import quat_wxyz_to_matrix, tcp_pose_from_proprio, view_poses
 from oralscan.runtime.kinematics import Kinematics
 from oralscan.runtime.memory import FREE, OCCUPIED, UNKNOWN
@@ -169,7 +169,7 @@ def test_observable_unknown_is_the_boundary_of_free_space():
     s = np.full((5, 5, 5), UNKNOWN, dtype=np.uint8)
     s[2, 2, 2] = FREE
     s[2, 2, 3] = OCCUPIED
-    obs = observable_unknown(s)
+    obs = frontier_mask(s)
     assert obs.sum() == 5                                      # 6 face neighbours minus the occupied one
     assert obs[1, 2, 2] and obs[2, 2, 1] and not obs[2, 2, 3] and not obs[0, 0, 0]
 

@@ -8,7 +8,8 @@ from oralscan.drivers import protocol as p
 from oralscan.drivers.protocol import Keys, ProtocolError
 from oralscan.runtime.memory import FREE, OCCUPIED, UNKNOWN, TriStateMemory
 from oralscan.runtime.runtime_config import CONFIG_DIR, load_runtime_config
-from oralscan.runtime.view_scene import frontier_mask, memory_voxel_indices
+from oralscan.runtime.memory import frontier_mask
+from oralscan.runtime.view_scene import memory_voxel_indices
 
 WORKSPACE = load_runtime_config(CONFIG_DIR / "twin.toml").workspace
 K = np.array([[103.5, 0.0, 72.0], [0.0, 103.5, 60.0], [0.0, 0.0, 1.0]])

@@ -14,7 +14,7 @@ Per occupied voxel b, from its 26 neighbours (offsets o, unit ô):
   through, i.e. outward; voxels without a free neighbour have no normal and are not seeds;
 - **unknown fraction** u(b): of the neighbours not behind the surface (cos(ô, n) >
   −``behind_cos``), the fraction that is *observable* unknown (unknown with a free 6-neighbour,
-  :func:`~oralscan.policy_models.baselines.nbv_volumetric.observable_unknown`): space next to
+  :func:`~oralscan.runtime.memory.frontier_mask`): space next to
   the seen surface that no line of sight has reached yet. (Unknown voxels behind the surface,
   inside the tooth, border every surface voxel and never become known, so they are not counted;
   counting them makes every surface voxel a frontier and the planner parks.)
@@ -36,11 +36,10 @@ import numpy as np
 
 from oralscan.drivers.config import param
 from oralscan.runtime.kinematics import Kinematics
-from oralscan.runtime.memory import FREE, OCCUPIED, UNKNOWN
+from oralscan.runtime.memory import FREE, OCCUPIED, UNKNOWN, frontier_mask
 from oralscan.runtime.policy import Policy
 from oralscan.runtime.workspace import WorkspaceConfig
 
-from .nbv_volumetric import observable_unknown
 from .view_filter import (ViewFilter, ViewFilterConfig, relative_action, tcp_pose_from_proprio,
                           view_poses, voxel_centres)
 
@@ -94,7 +93,7 @@ def frontier_seeds(states: np.ndarray, workspace: WorkspaceConfig, cfg: Frontier
     n = n[has] / norm[has, None]
     nb, occ, flat = nb[has], occ[has], flat[has]
     obs = np.zeros(pad.shape, dtype=bool)
-    obs[1:-1, 1:-1, 1:-1] = observable_unknown(states)
+    obs[1:-1, 1:-1, 1:-1] = frontier_mask(states)
     front_side = n @ _UNIT.T > -cfg.behind_cos          # not behind the surface
     u = np.count_nonzero(front_side & obs.reshape(-1)[flat[:, None] + _OFFSETS @ strides], axis=1) \
         / np.maximum(np.count_nonzero(front_side, axis=1), 1)

@@ -31,14 +31,14 @@ import numpy as np
 
 from oralscan.drivers.config import ConfigError, param
 from oralscan.runtime.kinematics import Kinematics
-from oralscan.runtime.memory import FREE, UNKNOWN
+from oralscan.runtime.memory import UNKNOWN, frontier_mask
 from oralscan.runtime.policy import Policy
 from oralscan.runtime.workspace import WorkspaceConfig
 
 from .view_filter import (ViewFilter, ViewFilterConfig, relative_action, tcp_pose_from_proprio,
                           view_poses, voxel_centres)
 
-__all__ = ["VolumetricNBVConfig", "VolumetricNBVPolicy", "observable_unknown"]
+__all__ = ["VolumetricNBVConfig", "VolumetricNBVPolicy"]
 
 
 @dataclass(frozen=True)
@@ -62,19 +62,6 @@ class VolumetricNBVConfig:
     def __post_init__(self) -> None:
         if self.n_azimuth * len(self.elevations_deg) * len(self.radii) < 1:
             raise ConfigError("the candidate grid is empty")
-
-
-def observable_unknown(states: np.ndarray) -> np.ndarray:
-    """(nx, ny, nz) bool: unknown voxels with a free 6-neighbour (the explored volume's boundary)."""
-    free = states == FREE
-    near = np.zeros_like(free)
-    near[1:] |= free[:-1]
-    near[:-1] |= free[1:]
-    near[:, 1:] |= free[:, :-1]
-    near[:, :-1] |= free[:, 1:]
-    near[:, :, 1:] |= free[:, :, :-1]
-    near[:, :, :-1] |= free[:, :, 1:]
-    return near & (states == UNKNOWN)
 
 
 def _ball_voxels(ws: WorkspaceConfig, mask: np.ndarray, centre: np.ndarray, radius: float) -> np.ndarray:
@@ -130,7 +117,7 @@ class VolumetricNBVPolicy(Policy):
     def local_target(self, states: np.ndarray, p_tcp: np.ndarray) -> np.ndarray | None:
         """(3,) m world local target (module docstring, step 2), None when nothing is unknown."""
         ws = self.workspace
-        obs = observable_unknown(states)
+        obs = frontier_mask(states)
         pts = _ball_voxels(ws, obs, p_tcp, self.cfg.local_radius)
         if len(pts) == 0:
             everywhere = np.argwhere(obs) if obs.any() else np.argwhere(states == UNKNOWN)
