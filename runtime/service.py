@@ -48,14 +48,14 @@ from oralscan.runtime.kinematics import Kinematics
 from oralscan.runtime.observation import DepthFrame
 from oralscan.runtime.policy import Policy
 from oralscan.runtime.pose_history import JointStateHistory, StampError
-from oralscan.runtime.recorder import Recorder
+from oralscan.runtime.recorder import Recorder, RecordingError
 from oralscan.runtime.registration import PoseCorrector
 from oralscan.runtime.runtime_config import RuntimeConfig, pose_matrix_from_config
 from oralscan.runtime.safety import (ProposedCommand, Reaction, ResetRefused, Rule, SafetyEvent,
                                      Supervisor, TcpSafetyConfig, TickInputs, WorkspaceFrame)
 from oralscan.runtime.session import DecisionGate, ScanSession
 from oralscan.runtime.state_machine import IllegalTransition, ScanState
-from oralscan.runtime.ticker import Ticker, percentile_summary, set_realtime_priority
+from oralscan.runtime.ticker import SampleWindow, Ticker, percentile_summary, set_realtime_priority
 from oralscan.runtime.trajectory import TrajectoryGenerator
 from oralscan.runtime.view_scene import memory_voxel_indices
 from oralscan.runtime.workspace import WorkspaceConfig
@@ -97,13 +97,17 @@ class _EventSetter:
         self._event.set()
 
 
+FAULTS_KEPT = 100  # fault texts kept in RunSummary.faults (the count is kept whole)
+
+
 @dataclass
 class RunSummary:
     """What one scan did, for the one-screen summary and ``runtime_summary.json``."""
 
     termination: str | None = None
     steps: int = 0
-    faults: list[str] = field(default_factory=list)
+    faults: list[str] = field(default_factory=list)   # "rule: detail", the last FAULTS_KEPT
+    faults_total: int = 0                             # faults latched in this service run
     control: dict[str, Any] = field(default_factory=dict)
     perception: dict[str, Any] = field(default_factory=dict)
     latency: dict[str, Any] = field(default_factory=dict)
@@ -113,6 +117,7 @@ class RunSummary:
 
     def as_dict(self) -> dict[str, Any]:
         return dict(termination=self.termination, steps=self.steps, faults=self.faults,
+                    faults_total=self.faults_total,
                     control=self.control, perception=self.perception, latency=self.latency,
                     counters=self.counters, recording=self.recording, priority_error=self.priority_error)
 
@@ -297,7 +302,7 @@ class RuntimeService:
         self._commands_sent = 0
         self._rejected = 0
         self._pending_latency: dict[int, int] = {}    # target seq -> depth frame receive time (ns)
-        self._latency_s: deque[float] = deque(maxlen=100_000)  # bounded: a service runs for days
+        self._latency_s = SampleWindow(100_000)       # frame-to-command, s; allocated up front
         self._target_seq = 0
         self._last_depth_recv: int | None = None
         self._termination: str | None = None
@@ -310,12 +315,14 @@ class RuntimeService:
         # worker state
         self._worker_stop = threading.Event()
         self._worker_busy_since: int | None = None
-        self._perception_s: deque[float] = deque(maxlen=100_000)
+        self._perception_s = SampleWindow(100_000)    # perception step cost, s
         self._depth_seen = 0
         self._worker_enabled = threading.Event()
         self._next_voxels_ns = 0                      # earliest stamp of the next MemoryVoxels
 
         self._recorder: Recorder | None = None
+        self._scans_started = 0                       # scan/start accepted in this service run
+        self._rotations: deque[tuple[int, Path]] = deque()  # (stamp ns, next file): recorder thread
         self._late_records = 0
         self._record_stop = threading.Event()
         self._alive_token = None
@@ -466,8 +473,19 @@ class RuntimeService:
         self._record_scan_start(time.time_ns())
 
     def _record_scan_start(self, now: int) -> None:
-        """Record what ``oralscan-replay`` needs to rerun this scan (on the scan/start topic)."""
+        """Record what ``oralscan-replay`` needs to rerun this scan (on the scan/start topic).
+
+        One MCAP per scan: the service's first scan goes into ``scan.mcap`` (opened at start),
+        each later one starts a new file ``scan-NNNN.mcap`` (N = the scan's number in this
+        service run) holding everything from its ``scan/start`` until the next. A service that
+        scans all day so never grows one file (and mcap's in-memory index of it) without bound.
+        """
         from oralscan.drivers.config import to_dict
+        self._scans_started += 1
+        if self.run_dir is not None and self._scans_started > 1:
+            path = self.run_dir / f"scan-{self._scans_started:04d}.mcap"
+            self._rotations.append((now, path))
+            self.summary.recording = str(path)
         params = {"config": to_dict(replace(self.cfg, workspace=self.workspace)),
                   "policy": str(self.policy_path) if self.policy_path is not None else "",
                   "T_flange_scanner": self.kin.T_flange_scanner.tolist(),
@@ -731,7 +749,9 @@ class RuntimeService:
         if ev is None:
             return
         if ev.reaction >= Reaction.FAULT and ev.active:
+            self.summary.faults_total += 1
             self.summary.faults.append(f"{ev.rule.value}: {ev.detail}")
+            del self.summary.faults[:-FAULTS_KEPT]  # a service that runs for days: bounded
         msg = protocol.make(protocol.SAFETY_EVENT, header=protocol.header(ev.stamp_ns, "world"),
                             rule=_RULE_CODES.get(ev.rule, 0), rule_name=ev.rule.value,
                             reaction=_REACTION_CODES[ev.reaction] if ev.active else 0,
@@ -927,12 +947,19 @@ class RuntimeService:
         last_written = -1
         while True:
             stop = self._record_stop.wait(0.02)
+            while self._rotations:  # a new scan's file: it opens at its stamp, in log-time order
+                t, path = self._rotations.popleft()
+                heapq.heappush(heap, (t, order, ("rotate", "", "", path, t)))
+                order += 1
             for item in self._record_ring.drain():
                 heapq.heappush(heap, (item[4], order, item))
                 order += 1
             horizon = time.time_ns() - window_ns
             while heap and (stop or heap[0][0] <= horizon):
-                t, _, (_, key, typename, payload, _) = heapq.heappop(heap)
+                t, _, (kind, key, typename, payload, _) = heapq.heappop(heap)
+                if kind == "rotate":
+                    self._rotate_recording(payload)
+                    continue
                 if t < last_written:
                     self._late_records += 1
                 last_written = max(last_written, t)
@@ -940,10 +967,25 @@ class RuntimeService:
                     try:
                         self._recorder.record(key, typename, payload, t)
                     except OSError as exc:  # disk full or gone: stop safely, say so
-                        self._recorder = None
-                        self._loop.call_soon_threadsafe(self._worker_fault, f"recording failed: {exc}")
+                        self._recording_failed(exc)
             if stop:
                 return
+
+    def _rotate_recording(self, path: Path) -> None:
+        """Recorder thread: finalize the current MCAP and open ``path`` for the next scan."""
+        if self._recorder is None:  # recording already failed: the fault said so
+            return
+        try:
+            self._recorder.close()
+            self._recorder = Recorder(path, self.cfg.recording.mcap,
+                                      metadata={"namespace": self.cfg.bus.namespace})
+        except (OSError, RecordingError) as exc:  # disk full, or the name taken
+            self._recording_failed(exc)
+
+    def _recording_failed(self, exc: Exception) -> None:
+        """Recorder thread: stop recording and fault the scan (the arm brakes), saying why."""
+        self._recorder = None
+        self._loop.call_soon_threadsafe(self._worker_fault, f"recording failed: {exc}")
 
     # ------------------------------------------------------------------ lifecycle
     async def run(self, once: bool = False, start: dict[str, Any] | None = None,

@@ -22,12 +22,11 @@ import asyncio
 import os
 import threading
 import time
-from collections import deque
 from collections.abc import Callable
 
 import numpy as np
 
-__all__ = ["Ticker", "TickStats", "percentile_summary", "set_realtime_priority"]
+__all__ = ["SampleWindow", "Ticker", "TickStats", "percentile_summary", "set_realtime_priority"]
 
 
 def set_realtime_priority(priority: int) -> str | None:
@@ -45,8 +44,44 @@ def set_realtime_priority(priority: int) -> str | None:
     return None
 
 
-def percentile_summary(values_s: list[float] | np.ndarray) -> dict[str, float]:
+class SampleWindow:
+    """The most recent ``size`` samples of one float quantity, in memory allocated up front.
+
+    A ``deque(maxlen=...)`` of Python floats grows by about 32 bytes a sample until it is full;
+    at 100 Hz a 200,000-sample window takes 33 minutes to fill, which reads as a leak in a soak.
+    This ring is one float64 array, written (so its pages are resident) when it is made: the
+    process's memory is the same after one tick and after a week.
+
+    Args:
+        size: number of samples kept (≥ 1).
+    """
+
+    def __init__(self, size: int) -> None:
+        if size < 1:
+            raise ValueError(f"SampleWindow size must be >= 1, got {size!r}")
+        self._buf = np.full(int(size), np.nan)  # written now: resident from the start
+        self._next = 0                          # total samples ever appended
+
+    def append(self, value: float) -> None:
+        self._buf[self._next % self._buf.size] = value
+        self._next += 1
+
+    def __len__(self) -> int:
+        return min(self._next, self._buf.size)
+
+    def values(self) -> np.ndarray:
+        """(len(self),) the kept samples, oldest first (a copy)."""
+        n, size = self._next, self._buf.size
+        if n <= size:
+            return self._buf[:n].copy()
+        i = n % size
+        return np.concatenate((self._buf[i:], self._buf[:i]))
+
+
+def percentile_summary(values_s: list[float] | np.ndarray | SampleWindow) -> dict[str, float]:
     """Median, p95, p99 and max of a list of durations, in milliseconds (NaN when empty)."""
+    if isinstance(values_s, SampleWindow):
+        values_s = values_s.values()
     v = np.asarray(values_s, dtype=float) * 1e3
     if v.size == 0:
         return {"n": 0, "p50_ms": float("nan"), "p95_ms": float("nan"), "p99_ms": float("nan"),
@@ -61,15 +96,16 @@ class TickStats:
     lateness_s: callback start − scheduled deadline, s. wake_s: timer-thread wake-up −
     deadline, s (the OS's share of the lateness). duration_s: callback run time, s.
     ticks / overruns / late_over_2ms: totals since start (ints, never reset); overruns are
-    ticks skipped because the previous one was still running. The percentile windows are bounded
-    (default 200,000 ticks = 33 min at 100 Hz), so a service that runs for days holds constant memory.
+    ticks skipped because the previous one was still running. The percentile windows (default
+    200,000 ticks = 33 min at 100 Hz) are :class:`SampleWindow` rings allocated up front, so a
+    service that runs for days holds constant memory.
     """
 
     def __init__(self, period_s: float, window: int = 200_000) -> None:
         self.period_s = period_s
-        self.lateness_s: deque[float] = deque(maxlen=window)
-        self.wake_s: deque[float] = deque(maxlen=window)
-        self.duration_s: deque[float] = deque(maxlen=window)
+        self.lateness_s = SampleWindow(window)
+        self.wake_s = SampleWindow(window)
+        self.duration_s = SampleWindow(window)
         self.ticks = 0
         self.overruns = 0
         self.late_over_2ms = 0
@@ -84,7 +120,7 @@ class TickStats:
     def summary(self) -> dict[str, object]:
         """Lateness (total and its wake-up part), duration percentiles (ms), overruns, ticks later
         than 2 ms, and the period between successive tick starts (jitter around period_ms)."""
-        late = np.asarray(self.lateness_s)
+        late = self.lateness_s.values()
         return {
             "period_ms": self.period_s * 1e3,
             "ticks": self.ticks,

@@ -204,14 +204,20 @@ class Rig:
             protocol.CONTACT_EVENT, header=protocol.header(time.time_ns(), "world"), body_a="scanner",
             body_b="jaw", position=point, penetration=0.0005))
 
+    def recordings(self) -> list[Path]:
+        """The run's MCAP files, one per scan, in the order they were started."""
+        return sorted(self.run_dir.glob("scan*.mcap"), key=lambda p: (p.name != "scan.mcap", p.name))
+
     def recorded_rules(self, since_ns: int) -> set[str]:
-        """Rule names on the MCAP's safety_event topic logged after ``since_ns``."""
-        try:
-            return {m.msg.rule_name for m in read_messages(self.run_dir / "scan.mcap",
-                                                           ["/oralscan/runtime/safety_event"])
-                    if m.log_time_ns >= since_ns}
-        except RecordingError:  # the last chunk is being written
-            return set()
+        """Rule names on the safety_event topic of the run's recordings logged after ``since_ns``."""
+        rules: set[str] = set()
+        for path in self.recordings():
+            try:
+                rules |= {m.msg.rule_name for m in read_messages(path, ["/oralscan/runtime/safety_event"])
+                          if m.log_time_ns >= since_ns}
+            except RecordingError:  # the last chunk is being written
+                pass
+        return rules
 
     def assert_recorded(self, rule: str, since_ns: int) -> None:
         wait_for(lambda: rule in self.recorded_rules(since_ns), 10.0, f"{rule} in the recording")
@@ -467,3 +473,32 @@ def test_latched_fault_is_cleared_only_by_reset(rig):
     assert any(e[1] == "reset" and e[3].startswith("cleared estop") for e in ev), [e for e in ev if e[1] == "reset"]
     rig.assert_commands_inside_limits(mark)
     rig.assert_recorded("reset", mark[0])
+
+
+def test_each_scan_is_recorded_in_a_file_of_its_own(rig):
+    """Serve mode: the first scan is in scan.mcap, each later one in scan-NNNN.mcap, which
+    begins with that scan's scan/start; the file before it is finalized (summary written)."""
+    rig.to_scanning()
+    rig.to_idle()
+    rig.query(KEYS.scan_start, "{}")
+    wait_for(lambda: rig.status()["state"] == "scanning", 60.0, "scanning")
+    n = rig.service._scans_started
+    newest = rig.run_dir / f"scan-{n:04d}.mcap"
+    wait_for(lambda: newest.exists(), 10.0, f"{newest.name} opened")
+    assert rig.service.summary.recording == str(newest)
+    previous = rig.recordings()[-2]
+    before = list(read_messages(previous, allow_truncated=False))  # complete, with its summary
+    assert any(m.topic == "/oralscan/runtime/scan/start" for m in before), previous.name
+    wait_for(lambda: any(True for _ in _safe_read(newest)), 10.0, f"{newest.name} written")
+    first = next(iter(_safe_read(newest)))
+    assert first.topic == "/oralscan/runtime/scan/start", first.topic
+    assert max(m.log_time_ns for m in before) <= first.log_time_ns
+    rig.to_idle()
+
+
+def _safe_read(path: Path):
+    """The messages readable so far from a file that is being written."""
+    try:
+        return list(read_messages(path))
+    except RecordingError:
+        return []
