@@ -153,6 +153,8 @@ class Keys:
     contact: str = field(init=False)
     tooth_coverage: str = field(init=False)
     memory_voxels: str = field(init=False)
+    # recording only (not on the bus): received samples that did not decode, as std_msgs/String
+    rejected_input: str = field(init=False)
     # queries
     scan_start: str = field(init=False)
     scan_stop: str = field(init=False)
@@ -176,6 +178,7 @@ class Keys:
             policy_step=f"{ns}/runtime/policy_step", safety_event=f"{ns}/runtime/safety_event",
             cloud=f"{ns}/runtime/cloud", tf=f"{ns}/tf", contact=f"{ns}/twin/contact",
             tooth_coverage=f"{ns}/twin/coverage", memory_voxels=f"{ns}/runtime/memory_voxels",
+            rejected_input=f"{ns}/runtime/rejected_input",
             scan_start=f"{ns}/runtime/scan/start", scan_stop=f"{ns}/runtime/scan/stop",
             status_query=f"{ns}/runtime/status", reset=f"{ns}/runtime/reset",
             arm_recover=f"{ns}/arm/recover", alive_prefix=f"{ns}/alive",

@@ -343,7 +343,7 @@ class RuntimeService:
         def put(r: bus.Received) -> None:
             for t in targets:
                 t.put(r)
-            ring.put(("raw", r.key, r.typename, r.payload, r.recv_ns))
+            ring.put(("rx", r.key, r.typename, r.payload, r.recv_ns))  # checked before it is written
         return put
 
     def _open_bus(self) -> None:
@@ -963,13 +963,30 @@ class RuntimeService:
                 if t < last_written:
                     self._late_records += 1
                 last_written = max(last_written, t)
-                if self._recorder is not None:
-                    try:
-                        self._recorder.record(key, typename, payload, t)
-                    except OSError as exc:  # disk full or gone: stop safely, say so
-                        self._recording_failed(exc)
+                if self._recorder is None:
+                    continue
+                if kind == "rx":  # a received sample: only what decodes goes on its topic
+                    key, typename, payload = self._checked_input(key, typename, payload)
+                try:
+                    self._recorder.record(key, typename, payload, t)
+                except (OSError, RecordingError) as exc:  # disk full or gone: stop safely, say so
+                    self._recording_failed(exc)
             if stop:
                 return
+
+    def _checked_input(self, key: str, typename: str, payload: bytes) -> tuple[str, str, bytes]:
+        """Recorder thread: ``(key, typename, payload)`` of a received sample that decodes, else
+        a note on ``rejected_input`` (std_msgs/String, JSON ``{"key", "bytes", "reason"}``) in
+        its place. Garbage from a broken driver or a stranger would otherwise make the file
+        undecodable for every reader (and an oversized sample would stop the recorder); the
+        control loop refuses the same samples on its own (``messages_rejected``)."""
+        try:
+            protocol.decode(typename, payload)
+        except ProtocolError as exc:
+            note = json.dumps({"key": key, "bytes": len(payload), "reason": str(exc)[:200]})
+            return (self.keys.rejected_input, protocol.STRING,
+                    protocol.encode(protocol.STRING, protocol.make(protocol.STRING, data=note)))
+        return key, typename, payload
 
     def _rotate_recording(self, path: Path) -> None:
         """Recorder thread: finalize the current MCAP and open ``path`` for the next scan."""

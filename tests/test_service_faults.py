@@ -17,6 +17,7 @@ themselves are unit-tested at the shipped 30 / 100 ms in ``test_safety.py``.
 from __future__ import annotations
 
 import asyncio
+import json
 import os
 import signal
 import subprocess
@@ -502,3 +503,24 @@ def _safe_read(path: Path):
         return list(read_messages(path))
     except RecordingError:
         return []
+
+
+def test_malformed_and_oversized_inputs_leave_the_recording_readable(rig):
+    """Garbage on subscribed keys (a broken driver, a stranger) is not written on their topics:
+    the recording stays decodable from end to end, each refused sample is noted on the
+    ``rejected_input`` topic (key, size, reason), and the recorder keeps recording after it."""
+    rig.to_idle()
+    mark = rig.mark()
+    oversized = b"\x00" * (protocol.MAX_PAYLOAD_BYTES[protocol.ESTOP] + 1)
+    for key, payload in ((KEYS.estop, oversized), (KEYS.estop, b"\x01\x02\x03"), (KEYS.tooth_coverage, b"junk")):
+        rig.client.put(key, payload)
+    time.sleep(0.5)
+    rig.query(KEYS.reset)                              # an event recorded after the garbage
+    rig.assert_recorded("reset", mark[0])
+    path = rig.recordings()[-1]
+    messages = list(read_messages(path))               # every message decodes
+    notes = [json.loads(m.msg.data) for m in messages
+             if m.topic == Keys.topic(KEYS.rejected_input) and m.log_time_ns >= mark[0]]
+    assert [(n["key"], n["bytes"]) for n in notes] == [
+        (KEYS.estop, len(oversized)), (KEYS.estop, 3), (KEYS.tooth_coverage, 4)], notes
+    assert all(n["reason"] for n in notes)

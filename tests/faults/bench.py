@@ -116,7 +116,8 @@ class Bench:
             text = re.sub(r"^realtime_priority\s*=.*$", f"realtime_priority = {RT_PRIORITY}", text, count=1, flags=re.M)
         else:
             text = text.replace("[control]\n", f"[control]\nrealtime_priority = {RT_PRIORITY}\n", 1)
-        for table, values in tables.items():
+        for table, values in tables.items():  # each given table replaces the shipped one
+            text = re.sub(rf"^\[{re.escape(table)}\]\n(?:(?!\[).*(?:\n|$))*", "", text, flags=re.M)
             body = "".join(f"{k} = {v!r}\n".replace("'", '"') for k, v in values.items())
             text += f"\n[{table}]\n{body}"
         path.write_text(text)
@@ -172,6 +173,7 @@ class Run:
         self.exit_code: int | None = None
         self.summary: dict = {}
         self.recorded: list[tuple[str, int]] | None = None
+        self.rejected_inputs = 0       # rejected_input notes in the recording (undecodable samples)
         self.recording_error: str | None = None
 
     # -- driving -------------------------------------------------------------------------
@@ -244,12 +246,15 @@ class Run:
         if d is None or not (d / "scan.mcap").exists():
             self.recording_error = "no recording"
             return
-        key = Keys(self.namespace).safety_event
-        try:
-            self.recorded = [(m.msg.rule_name, protocol.stamp_ns(m.msg))
-                             for m in read_messages(d / "scan.mcap", [key])]
+        keys = Keys(self.namespace)
+        events, rejected = Keys.topic(keys.safety_event), Keys.topic(keys.rejected_input)
+        try:  # every message of the file must decode, not only the safety events
+            messages = list(read_messages(d / "scan.mcap"))
         except RecordingError as exc:
             self.recording_error = str(exc)
+            return
+        self.recorded = [(m.msg.rule_name, protocol.stamp_ns(m.msg)) for m in messages if m.topic == events]
+        self.rejected_inputs = sum(m.topic == rejected for m in messages)
 
     # -- judging -------------------------------------------------------------------------
     def evaluate(self, w: Window) -> Row:

@@ -5,11 +5,15 @@ namespace and the runtime's, by another publisher on the bus, by a policy file, 
 and judged by :meth:`bench.Run.evaluate`: the expected reaction on time (counted in control
 ticks), no command outside the FR3 limits, and the events in the recording.
 
-The default (CI) variant is the recording tests in ``test_crash_recordings.py`` (SIGKILL,
-SIGTERM, disk full); every test here is ``@pytest.mark.slow`` (``--runslow``): the twin-based
-sequences proved too sensitive to machine load for the 2-core CI run (a starved twin trips the
-100 ms joint-state fault before the injected fault does). The per-rule fault tests through the
-running service are in the default run (``tests/test_service_faults.py``).
+The default (CI) variant: the recording tests in ``test_crash_recordings.py`` (SIGKILL,
+SIGTERM, disk full) and, here, one fault of each other kind whose deadline does not hang on
+the machine's load — a NaN policy (every step rejected), the scanner driver killed (liveliness),
+a hanging policy (the worker stalls). They run with the twin's joint-state limits (0.2 / 0.5 s,
+``twin.toml``), so a starved twin does not fault the scan before the injected fault does. The
+rest is ``@pytest.mark.slow`` (``--runslow``): the joint-state staleness sequences run with the
+FR3's 30 / 100 ms (:data:`FR3_STALENESS`), which a loaded 2-core CI machine trips by itself. The
+per-rule fault tests through the running service are in the default run too
+(``tests/test_service_faults.py``).
 Known defects are ``xfail(strict=True)`` with the reason; docs/safety.md ("Fault-injection
 suite") lists every fault with its detection, reaction, deadline and test.
 """
@@ -35,6 +39,10 @@ pytestmark = pytest.mark.timeout(300)
 ARM_STREAMS = ("joint_states", "arm_status")
 SCANNER_STREAMS = ("depth", "camera_info")
 STALE_HOLD_MS, STALE_FAULT_MS, DEPTH_HOLD_MS = 30.0, 100.0, 150.0   # runtime/configs/safety.toml
+# The tests of joint-state staleness run with the FR3's limits (fr3.toml, safety.toml), not the
+# twin's relaxed 0.2 / 0.5 s (twin.toml): their deadlines are the FR3's.
+FR3_STALENESS = {"safety.staleness": {"joint_state_hold_s": STALE_HOLD_MS / 1e3,
+                                      "joint_state_fault_s": STALE_FAULT_MS / 1e3}}
 STEP_TIMEOUT_MS = 1000.0                                             # [perception].step_timeout_s
 GATE_MAX_MS = 500.0                                                  # DecisionGate: 0.5 s at most
 
@@ -86,7 +94,60 @@ def _garbage_burst(run, duration_s: float, size: int | None = None, rate_hz: flo
 # default (CI) variant
 # ------------------------------------------------------------------------------------------
 
-@pytest.mark.slow  # twin-based sequence: too load-sensitive for the 2-core CI default run
+def test_nan_policy_is_rejected_every_step(bench, tmp_path):
+    """An ONNX policy whose every output is NaN: each action is rejected (action_nonfinite, the
+    last safe target is held) and the scan runs to its horizon without a single bad command."""
+    T = _node("test_nan_policy_is_rejected_every_step")
+    run = bench.run("policy_nan", horizon=6, policy=constant_action_onnx(tmp_path / "nan.onnx", math.nan))
+    try:
+        assert run.wait_state("scanning", 90), run.rt.log_text()[-800:]
+        t0 = time.time_ns()
+        run.observe("policy returns NaN", t0, 60.0, expected="REJECT (action_nonfinite) each step",
+                    rules=("action_nonfinite",), test=T, until_exit=True)
+    finally:
+        run.finish()
+    rows = [run.evaluate(w) for w in run.windows]
+    steps = run.monitor.steps
+    assert steps and all(rejected for _, _, rejected in steps), steps
+    assert run.summary["termination"] == "horizon" and run.exit_code == 0, run.summary
+    n_events = len(run.monitor.events_since(0, ("action_nonfinite",)))
+    assert n_events >= len(steps), (n_events, len(steps))
+    _assert_rows(run, rows)
+
+
+def test_scanner_driver_killed_faults(bench):
+    T = _node("test_scanner_driver_killed_faults")
+    run = bench.scanning_run("scanner_killed")
+    try:
+        t = bench.proxy.kill_driver("scanner_driver", *SCANNER_STREAMS)
+        run.observe("scanner driver killed", t, 30.0, expected="FAULT (liveliness_lost)",
+                    rules=("liveliness_lost",), deadline_ms=0.0, test=T, until_exit=True)
+    finally:
+        run.finish()
+        bench.proxy.revive_driver("scanner_driver", *SCANNER_STREAMS)
+    _assert_rows(run, [run.evaluate(w) for w in run.windows])
+
+
+def test_hanging_policy_stalls_the_worker_and_faults(bench):
+    """The policy blocks (the worker thread stalls): perception_stalled after step_timeout_s."""
+    T = _node("test_hanging_policy_stalls_the_worker_and_faults")
+    run = bench.scanning_run("policy_hang", fault_policy="hang:3", steps=3)
+    try:
+        t = run.monitor.steps[-1][0]
+        run.observe("policy hangs (worker thread stalled)", t, 30.0, expected="FAULT (external_fault: perception_stalled)",
+                    rules=("external_fault",), deadline_ms=STEP_TIMEOUT_MS + GATE_MAX_MS, test=T, until_exit=True)
+    finally:
+        run.finish()
+    rows = [run.evaluate(w) for w in run.windows]
+    assert any("perception_stalled" in e.detail or "stalled" in e.detail for e in run.monitor.faults())
+    _assert_rows(run, rows)
+
+
+# ------------------------------------------------------------------------------------------
+# full list (slow)
+# ------------------------------------------------------------------------------------------
+
+@pytest.mark.slow  # FR3 staleness limits: a loaded 2-core CI machine trips them by itself
 def test_bus_faults_in_one_scan(bench):
     """One scan, faults one after another (each cleared before the next), ending with a
     combination: the arm driver killed while every depth frame is all-NaN.
@@ -113,7 +174,7 @@ def test_bus_faults_in_one_scan(bench):
         lambda r: r.inject("all-NaN depth (0.6 s)", AllNanDepth(), ("depth",), 0.6, expected="PASS", test=T),
     ]
     runs, discarded, restarts = [], [], 0
-    run = bench.scanning_run("bus_sequence", horizon=400)
+    run = bench.scanning_run("bus_sequence", horizon=400, tables=FR3_STALENESS)
     runs.append(run)
     i = 0
     while i < len(steps):
@@ -124,7 +185,8 @@ def test_bus_faults_in_one_scan(bench):
             discarded.append(f"{w.fault}: {own_fault[0].rule} ({own_fault[0].detail})")
             run.finish()
             restarts += 1
-            run = bench.scanning_run(f"bus_sequence_restart{restarts}", horizon=400)
+            run = bench.scanning_run(f"bus_sequence_restart{restarts}", horizon=400,
+                                     tables=FR3_STALENESS)
             runs.append(run)
             continue
         i += 1
@@ -146,6 +208,8 @@ def test_bus_faults_in_one_scan(bench):
     assert run.exit_code == 1, f"a fault must end the --once run with status 1, got {run.exit_code}"
     burst_run = next(r for r in runs if any(x.fault.startswith("malformed burst") for x in r.windows))
     assert burst_run.summary["counters"]["messages_rejected"] > 0, "the malformed burst was not counted"
+    assert burst_run.recording_error is None and burst_run.rejected_inputs > 0, (
+        burst_run.recording_error, "the malformed burst is not noted in the recording")
     assert "liveliness_lost" in rows[-1].observed, rows[-1].observed
     bad = [f"{x.fault}: {x.verdict} (observed {x.observed}; {'; '.join(x.notes)})" for x in rows if x.problems]
     assert not bad, "\n".join(bad)
@@ -154,36 +218,10 @@ def test_bus_faults_in_one_scan(bench):
         assert not r.monitor.arm_violations()
 
 
-@pytest.mark.slow  # twin-based sequence: too load-sensitive for the 2-core CI default run
-def test_nan_policy_is_rejected_every_step(bench, tmp_path):
-    """An ONNX policy whose every output is NaN: each action is rejected (action_nonfinite, the
-    last safe target is held) and the scan runs to its horizon without a single bad command."""
-    T = _node("test_nan_policy_is_rejected_every_step")
-    run = bench.run("policy_nan", horizon=6, policy=constant_action_onnx(tmp_path / "nan.onnx", math.nan))
-    try:
-        assert run.wait_state("scanning", 90), run.rt.log_text()[-800:]
-        t0 = time.time_ns()
-        run.observe("policy returns NaN", t0, 60.0, expected="REJECT (action_nonfinite) each step",
-                    rules=("action_nonfinite",), test=T, until_exit=True)
-    finally:
-        run.finish()
-    rows = [run.evaluate(w) for w in run.windows]
-    steps = run.monitor.steps
-    assert steps and all(rejected for _, _, rejected in steps), steps
-    assert run.summary["termination"] == "horizon" and run.exit_code == 0, run.summary
-    n_events = len(run.monitor.events_since(0, ("action_nonfinite",)))
-    assert n_events >= len(steps), (n_events, len(steps))
-    _assert_rows(run, rows)
-
-
-# ------------------------------------------------------------------------------------------
-# full list (slow)
-# ------------------------------------------------------------------------------------------
-
 @pytest.mark.slow
 def test_joint_state_stall_faults_after_100ms(bench):
     T = _node("test_joint_state_stall_faults_after_100ms")
-    run = bench.scanning_run("stall_fault")
+    run = bench.scanning_run("stall_fault", tables=FR3_STALENESS)
     try:
         run.inject("joint states stalled 300 ms", Stall(), ("joint_states",), 0.3,
                    expected="FAULT (joint_state_lost)", rules=("joint_state_lost",),
@@ -198,7 +236,7 @@ def test_network_partition_faults(bench):
     """Every stream in both directions stops; the liveliness tokens stay (a partition is seen
     through the joint state's age long before Zenoh's lease)."""
     T = _node("test_network_partition_faults")
-    run = bench.scanning_run("partition")
+    run = bench.scanning_run("partition", tables=FR3_STALENESS)
     try:
         run.inject("network partition (all streams, both directions, 1 s)", Drop(), (), 1.0,
                    expected="FAULT (joint_state_lost)", rules=("joint_state_lost",),
@@ -210,23 +248,9 @@ def test_network_partition_faults(bench):
 
 
 @pytest.mark.slow
-def test_scanner_driver_killed_faults(bench):
-    T = _node("test_scanner_driver_killed_faults")
-    run = bench.scanning_run("scanner_killed")
-    try:
-        t = bench.proxy.kill_driver("scanner_driver", *SCANNER_STREAMS)
-        run.observe("scanner driver killed", t, 30.0, expected="FAULT (liveliness_lost)",
-                    rules=("liveliness_lost",), deadline_ms=0.0, test=T, until_exit=True)
-    finally:
-        run.finish()
-        bench.proxy.revive_driver("scanner_driver", *SCANNER_STREAMS)
-    _assert_rows(run, [run.evaluate(w) for w in run.windows])
-
-
-@pytest.mark.slow
 def test_joint_states_delayed_constantly_are_tolerated(bench):
     T = _node("test_joint_states_delayed_constantly_are_tolerated")
-    run = bench.scanning_run("delay")
+    run = bench.scanning_run("delay", tables=FR3_STALENESS)
     try:
         run.inject("joint states delayed 20 ms (constant, 2 s)", Delay(0.02), ("joint_states",), 2.0,
                    expected="PASS", test=T)
@@ -249,7 +273,7 @@ BUG_FROZEN = ("the supervisor judges joint-state staleness on receive times only
 @pytest.mark.slow
 def test_frozen_joint_states_are_detected(bench):
     T = _node("test_frozen_joint_states_are_detected")
-    run = bench.scanning_run("frozen")
+    run = bench.scanning_run("frozen", tables=FR3_STALENESS)
     try:
         run.inject("joint states frozen (same stamp and values re-sent, 1 s)", Freeze(), ("joint_states",), 1.0,
                    expected="FAULT (joint_state_lost: no new stamp for > 100 ms)", rules=("joint_state_lost",),
@@ -293,7 +317,7 @@ def test_malformed_burst_on_joint_states_does_not_mask_valid_ones(bench):
         def apply(self, payload: bytes):
             return [(0.0, payload)] + super().apply(payload)
 
-    run = bench.scanning_run("joint_burst")
+    run = bench.scanning_run("joint_burst", tables=FR3_STALENESS)
     try:
         run.inject("malformed burst after every valid joint state (0.5 s)", AfterEach(size=200, extra=2),
                    ("joint_states",), 0.5, expected="PASS (valid states still used)", test=T)
@@ -419,19 +443,3 @@ def test_policy_raising_other_errors_faults(bench, tmp_path, how):
     finally:
         run.abort()
     _assert_rows(run, [run.evaluate(w) for w in run.windows])
-
-
-@pytest.mark.slow
-def test_hanging_policy_stalls_the_worker_and_faults(bench):
-    """The policy blocks (the worker thread stalls): perception_stalled after step_timeout_s."""
-    T = _node("test_hanging_policy_stalls_the_worker_and_faults")
-    run = bench.scanning_run("policy_hang", fault_policy="hang:3", steps=3)
-    try:
-        t = run.monitor.steps[-1][0]
-        run.observe("policy hangs (worker thread stalled)", t, 30.0, expected="FAULT (external_fault: perception_stalled)",
-                    rules=("external_fault",), deadline_ms=STEP_TIMEOUT_MS + GATE_MAX_MS, test=T, until_exit=True)
-    finally:
-        run.finish()
-    rows = [run.evaluate(w) for w in run.windows]
-    assert any("perception_stalled" in e.detail or "stalled" in e.detail for e in run.monitor.faults())
-    _assert_rows(run, rows)
