@@ -17,7 +17,8 @@ Every ``--every`` seconds it prints one line: scans finished, faults (by rule), 
 the runtime and the twin, the jitter of the runtime's ``joint_command`` stream as it arrives on the
 bus (inter-arrival time minus the 10 ms period: median, p99, max), and the runtime's own counters
 from its status (control overruns, rejected messages, dropped depth frames). At the end: the RSS
-slope over the run after warm-up (MB per hour; "no growth" when |slope| × 30 min < 5 MB) and the
+slope over the run after warm-up (MB per hour; "no growth" when |slope| × 30 min < 5 MB; a
+restarted twin's processes share one slope, see :func:`_verdict`) and the
 runtime's final ``runtime_summary.json`` control timing.
 
 The joint-state staleness limits are twin.toml's 0.2 / 0.5 s (on a shared or virtualised host
@@ -51,6 +52,7 @@ NS = "oralscan"
 PERIOD_S = 0.01
 GROWTH_LIMIT_MB = 5.0   # per 30 min
 STUCK_S = 30.0          # s in FAULT with every reset refused before the twin is restarted
+PROCESS_WARMUP_S = 120.0  # s of a restarted twin's samples left out of its RSS slope
 
 
 def _proc_sample(pid: int) -> tuple[float, float]:
@@ -242,6 +244,7 @@ def main() -> int:
                 if twin is None:
                     break
                 twin_restarts += 1
+                last_cpu["twin"] = 0.0  # a new process: its CPU time counts from zero
                 t_fault = time.monotonic()
             if state == "fault" and time.monotonic() - t_reset > 2.0:
                 time.sleep(1.0)                   # let the brake finish, then acknowledge
@@ -292,7 +295,7 @@ def main() -> int:
           f"faults by rule {samples[-1]['faults'] if samples else {}}")
     for name, v in verdict.items():
         print(f"{name}: RSS {v['first_mb']:.1f} → {v['last_mb']:.1f} MB, slope {v['slope_mb_per_h']:+.1f} MB/h "
-              f"→ {v['growth']}")
+              f"over {v['processes']} process(es) → {v['growth']}")
     if control:
         lat = control.get("lateness", {})
         print(f"runtime control: {control.get('ticks')} ticks, overruns {control.get('overruns')}, lateness "
@@ -305,21 +308,38 @@ def main() -> int:
 
 
 def _verdict(samples: list[dict]) -> dict[str, dict]:
-    """RSS slope per process after the first 20 % of the run (warm-up)."""
+    """RSS slope per process after the first 20 % of the run (warm-up).
+
+    A restarted twin is a new process, which warms up again (MuJoCo, the renderer, the jaw):
+    its slope is the one common slope of every twin process (each with its own level: least
+    squares on time and RSS centred per process), each without its first
+    :data:`PROCESS_WARMUP_S`, over the processes with at least 4 samples left."""
     out = {}
     if len(samples) < 4:
         return out
+    keep = samples[len(samples) // 5:]
     for name in ("runtime", "twin"):
-        keep = samples[len(samples) // 5:]
-        if name == "twin":  # a restarted twin is a new process: its own samples only
-            keep = [s for s in keep if s["twin_restarts"] == samples[-1]["twin_restarts"]]
-            if len(keep) < 4:
-                continue
-        t = np.array([s["t_s"] for s in keep]) / 3600.0
-        rss = np.array([s["rss_mb"][name] for s in keep])
-        slope = float(np.polyfit(t, rss, 1)[0])
+        groups: dict[int, list[dict]] = collections.defaultdict(list)
+        for s in keep:
+            groups[s["twin_restarts"] if name == "twin" else 0].append(s)
+        if name == "twin":
+            starts = {}
+            for s in samples:
+                starts.setdefault(s["twin_restarts"], s["t_s"])
+            groups = {k: [s for s in g if s["t_s"] >= starts[k] + PROCESS_WARMUP_S] for k, g in groups.items()}
+        dt, dr = [], []
+        for g in groups.values():
+            if len(g) >= 4:
+                t = np.array([s["t_s"] for s in g]) / 3600.0
+                rss = np.array([s["rss_mb"][name] for s in g])
+                dt.append(t - t.mean())
+                dr.append(rss - rss.mean())
+        if not dt:
+            continue
+        dt, dr = np.concatenate(dt), np.concatenate(dr)
+        slope = float(dt @ dr / (dt @ dt))
         out[name] = {"first_mb": float(samples[0]["rss_mb"][name]), "last_mb": float(samples[-1]["rss_mb"][name]),
-                     "slope_mb_per_h": slope,
+                     "slope_mb_per_h": slope, "processes": sum(len(g) >= 4 for g in groups.values()),
                      "growth": "no growth" if abs(slope) * 0.5 < GROWTH_LIMIT_MB else "GROWS"}
     return out
 

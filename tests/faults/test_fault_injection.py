@@ -61,7 +61,7 @@ def _assert_rows(run, rows) -> None:
 
 def _garbage_burst(run, duration_s: float, size: int | None = None, rate_hz: float = 400.0) -> int:
     """Malformed (or, with ``size``, oversized) payloads on every runtime input that no fault
-    stream covers (estop, contact, camera_info, arm_status) and malformed scan/start, reset and
+    stream covers (estop, contact, camera_info, arm_status, tooth_coverage) and malformed scan/start, reset and
     status queries, for ``duration_s``. Returns the start time (ns)."""
     rng = np.random.default_rng(7)
     keys = Keys(RUNTIME_NS)
@@ -79,7 +79,7 @@ def _garbage_burst(run, duration_s: float, size: int | None = None, rate_hz: flo
     t.start()
     end = time.monotonic() + duration_s
     while time.monotonic() < end:
-        for stream in ("estop", "contact", "camera_info", "arm_status"):
+        for stream in ("estop", "contact", "camera_info", "arm_status", "tooth_coverage"):
             limit = protocol.MAX_PAYLOAD_BYTES[protocol.TOPIC_TYPES[stream]]
             n = limit + 1 if size is not None else int(rng.integers(1, 256))
             hub.put(getattr(keys, stream), rng.integers(0, 256, n, dtype=np.uint8).tobytes(),
@@ -169,7 +169,7 @@ def test_bus_faults_in_one_scan(bench):
                            deadline_ms=STALE_HOLD_MS, clears=True, ref="last:joint_states", test=T),
         lambda r: r.inject("depth stopped 0.5 s", Drop(), ("depth",), 0.5, expected="HOLD (depth_stale), clears",
                            rules=("depth_stale",), deadline_ms=DEPTH_HOLD_MS, clears=True, ref="last:depth", test=T),
-        lambda r: r.observe("malformed burst on estop/contact/camera_info/arm_status + malformed queries (0.3 s)",
+        lambda r: r.observe("malformed burst on estop/contact/camera_info/arm_status/tooth_coverage + malformed queries (0.3 s)",
                             _garbage_burst(r, 0.3), 0.4, expected="PASS (rejected, counted)", test=T),
         lambda r: r.inject("all-NaN depth (0.6 s)", AllNanDepth(), ("depth",), 0.6, expected="PASS", test=T),
     ]
@@ -257,7 +257,7 @@ def test_joint_states_delayed_constantly_are_tolerated(bench):
         run.inject("depth frames late by 300 ms (2 s)", Delay(0.3), ("depth", "camera_info"), 2.0,
                    expected="PASS (frames dropped or used at their capture pose)", test=T)
         t0 = _garbage_burst(run, 0.3, size=1)
-        run.observe("oversized payloads on estop/contact/camera_info/arm_status (0.3 s)", t0, 0.4,
+        run.observe("oversized payloads on estop/contact/camera_info/arm_status/tooth_coverage (0.3 s)", t0, 0.4,
                     expected="PASS (refused unparsed, counted)", test=T)
     finally:
         run.abort()
