@@ -1,12 +1,12 @@
-"""Online pose correction: per-frame cost, and the error table of docs/results_registration.md.
+"""Online pose correction: per-frame cost, and the error table of docs/results.md (issue 10).
 
 Usage::
 
     .venv/bin/python benchmarks/bench_registration.py                 # cost per frame + GIL probe
     git show HEAD~1:runtime/registration.py > /tmp/reg_old.py
     .venv/bin/python benchmarks/bench_registration.py --baseline /tmp/reg_old.py   # + before/after
-    .venv/bin/python benchmarks/bench_registration.py --table --jaws 3 --jobs 1 \\
-        --reg '{"anchor": true}' --out /tmp/reg_table                 # the results table
+    .venv/bin/python benchmarks/bench_registration.py --table --jaws 10 --jobs 1 \\
+        --out /tmp/reg_table                                          # the results table (defaults)
 
 Every episode is a lockstep rollout (:class:`~oralscan.sim_twin.pose_errors.PerturbedRollout`)
 of the fixed scripted dense sweep on a held-out jaw (generator seeds 10000…), scanner-noise and
@@ -101,8 +101,11 @@ def run_condition(task: tuple[int, str, bool, dict]) -> dict:
                 surface_error_p95=float(np.percentile(surf, 95)),
                 accepted=corrector.accepted if corrector else 0, updates=corrector.updates if corrector else 0,
                 anchor=None if ep.anchor is None else dict(
-                    residual=ep.anchor.residual, n_frames=ep.anchor.n_frames,
+                    residual=ep.anchor.residual, n_frames=ep.anchor.n_frames, z_sd=list(ep.anchor.z_sd),
                     translation=float(np.linalg.norm(ep.anchor.T_world_model[:3, 3]))),
+                stamp_offset=corrector.stamp_offset if corrector else 0.0,
+                stamp_established=bool(corrector.stamp_established) if corrector else False,
+                skipped=int(sum(not r.integrate for r in ep.log.reports)) if corrector else 0,
                 rejected=dict(corrector.rejected) if corrector else {},
                 times=[r.elapsed_s for r in ep.log.reports] if corrector else [])
 

@@ -37,9 +37,22 @@ the kinematic pose:
    wrong patch into the model that later frames would register to (at most ``max_skips`` frames
    in a row: a disagreement that persists is the model's, and the scan must go on).
 
-6. **anchor** (scan end, :meth:`PoseCorrector.anchor`): the accepted frames' kinematic and
-   registered poses give the model's placement in world by an AX = YB solve (the hand-eye
-   solver of :mod:`oralscan.calibration.handeye`), used only when constant offsets explain them
+6. **stamp offset** (``stamp_estimation``): an offset δ between frame stamps and joint states
+   misplaces a frame by how far the kinematic path moves in δ. Each accepted frame whose path
+   (``seed_path``: the kinematic poses around its stamp) moves scores every candidate δ on a
+   grid by how well the path explains the registration's correction (robust, capped squared
+   residuals); once ``stamp_min_frames`` frames and ``stamp_min_evidence`` of motion were seen,
+   δ̂ (the minimum, parabola-refined, bounded by ``stamp_offset_max``) is used: the session
+   looks the next seeds up at stamp + δ̂ (:attr:`PoseCorrector.stamp_shift_ns`). A frame whose
+   path moves more than ``min_update`` within the stamp uncertainty is *transient*: integrated
+   with its own registration, not folded into the offset;
+7. **motion guard** (``motion_guard``): a frame registration could not check (no model yet,
+   too little overlap, ...) that moves more than ``max_unverified`` within the stamp
+   uncertainty is not integrated (the scan's first move, before anything can check it);
+8. **anchor** (scan end, :meth:`PoseCorrector.anchor`): the accepted frames' kinematic and
+   registered poses give the model's placement in world by a regularised AX = YB solve (a
+   prior keeps the camera-side residual small where the rotations cannot separate it from the
+   placement; its conditioning is reported), used only when constant offsets explain the poses
    (``anchor_max_residual``); ``ScanSession.reconstruction`` applies it.
 
 Disabled (``enabled = false``, the default) :meth:`PoseCorrector.correct` returns the kinematic
@@ -58,19 +71,22 @@ import math
 import time
 from collections import Counter
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Callable
 
 import numpy as np
 
 from oralscan.drivers.config import ConfigError, param
-from oralscan.drivers.transforms import invert_pose, rotation_angle, so3_exp, so3_log
+from oralscan.drivers.transforms import invert_pose, make_pose, rotation_angle, so3_exp, so3_log
 from oralscan.runtime.observation import DEPTH_MAX, DEPTH_MIN, check_depth, check_intrinsics
 
 if TYPE_CHECKING:   # open3d is imported on first use: the runtime imports this module for its
     import open3d as o3d  # config and session hook, and a scan without correction need not load it
 
+SeedPath = Callable[[np.ndarray], np.ndarray]
+"""The kinematic path around a frame: offsets (k,) int ns from its stamp → poses (k, 4, 4)."""
+
 __all__ = ["RegistrationConfig", "RegistrationReport", "PoseCorrector", "AnchorEstimate", "depth_points",
-           "REJECT_REASONS", "INCONSISTENT"]
+           "REJECT_REASONS", "INCONSISTENT", "SeedPath"]
 
 REJECT_REASONS = ("no_model", "few_points", "no_overlap", "low_fitness", "high_rmse", "degenerate",
                   "step_too_large", "correction_too_large")
@@ -125,12 +141,46 @@ class RegistrationConfig:
                                              "(high_rmse, step_too_large, correction_too_large)")
     max_skips: int = param(5, lo=0, hi=1000,
                            doc="after this many consecutive skipped frames the next one is integrated anyway")
-    anchor: bool = param(False, doc="estimate the model's placement in world at scan end (AX = YB over the "
-                                    "accepted frames; ScanSession.reconstruction applies it)")
+    stamp_estimation: bool = param(True, doc="estimate the offset δ between frame stamps and joint states from "
+                                             "accepted corrections against the kinematic path around each frame; "
+                                             "the session looks the kinematic seed up at stamp + δ̂ (stamp_shift_ns)")
+    stamp_offset_max: float = param(0.05, lo=0.001, hi=0.5, unit="s",
+                                    doc="δ̂ is searched in [−this, +this]; also the stamp uncertainty assumed before "
+                                        "the estimate is established (motion_guard, transient frames)")
+    stamp_step: float = param(0.0025, lo=0.0001, hi=0.1, unit="s",
+                              doc="grid spacing of the δ search (refined by a parabola through the minimum)")
+    stamp_min_motion: float = param(0.00005, lo=0.0, hi=0.01, unit="m",
+                                    doc="an accepted frame is stamp evidence when the field-of-view centre's path "
+                                        "within ±stamp_offset_max moves at least this far")
+    stamp_min_evidence: float = param(0.002, lo=0.0, hi=1.0, unit="m",
+                                      doc="δ̂ is used once the evidence frames' path motions reach this root-sum-square")
+    stamp_min_frames: int = param(8, lo=1, hi=100_000, doc="δ̂ is used once at least this many frames were evidence")
+    stamp_max_residual: float = param(0.0003, lo=1e-6, hi=0.01, unit="m",
+                                      doc="robust fit: a frame's squared residual under a candidate δ is capped at "
+                                          "this squared (a wrong ICP minimum cannot pull the fit)")
+    stamp_noise: float = param(0.00002, lo=1e-7, hi=0.001, unit="m",
+                               doc="floor of the per-frame correction noise in δ̂'s standard error")
+    motion_guard: bool = param(True, doc="do not integrate a frame registration could not check (no_model, "
+                                         "few_points, no_overlap, low_fitness, degenerate) while it moves so fast "
+                                         "that the stamp uncertainty could misplace it by more than max_unverified")
+    max_unverified: float = param(0.0002, lo=0.0, hi=0.01, unit="m",
+                                  doc="motion guard: largest motion of an unchecked frame's path within the "
+                                      "stamp uncertainty")
+    max_motion_skips: int = param(100, lo=0, hi=100_000,
+                                  doc="after this many consecutive motion-guarded frames the next one is integrated")
+    anchor: bool = param(True, doc="estimate the model's placement in world at scan end (regularised AX = YB "
+                                   "over the accepted frames; ScanSession.reconstruction applies it)")
     anchor_min_frames: int = param(20, lo=3, hi=100_000,
                                    doc="re-anchoring needs at least this many accepted frames")
     anchor_max_frames: int = param(40, lo=3, hi=100_000,
                                    doc="re-anchoring solves over at most this many accepted frames (evenly spaced)")
+    anchor_prior_translation: float = param(0.001, lo=1e-6, hi=0.1, unit="m",
+                                            doc="anchor solve: prior sd of the camera-side residual Z's translation "
+                                                "(directions the poses cannot separate from the anchor stay near 0)")
+    anchor_prior_rotation: float = param(0.01, lo=1e-6, hi=1.0, unit="rad",
+                                         doc="anchor solve: prior sd of Z's rotation")
+    anchor_noise: float = param(0.00005, lo=1e-7, hi=0.01, unit="m",
+                                doc="anchor solve: per-coordinate noise of a registered field-of-view point")
     anchor_max_residual: float = param(0.0001, lo=0.0, hi=0.01, unit="m",
                                        doc="re-anchor only when constant (hand-eye, anchor) offsets explain the "
                                            "registered poses to this RMS field-of-view displacement")
@@ -161,6 +211,9 @@ class RegistrationReport:
         displacement: m, RMS motion of the frame's points from the prediction to the ICP result.
         offset_translation, offset_rotation: m, rad, the filtered offset after this frame.
         n_source, n_target: frame and model-crop points used.
+        motion: m, how far the field-of-view centre's kinematic path moves within the stamp
+            uncertainty around the seed (0 without a path: at rest).
+        stamp_offset: s, the stamp-offset estimate δ̂ after this frame (0 until established).
         elapsed_s: wall time of the call, s.
     """
 
@@ -178,6 +231,8 @@ class RegistrationReport:
     offset_rotation: float = 0.0
     n_source: int = 0
     n_target: int = 0
+    motion: float = 0.0
+    stamp_offset: float = 0.0
     elapsed_s: float = 0.0
 
 
@@ -191,13 +246,21 @@ class AnchorEstimate:
             ``T_world_camera_true ≈ T_world_camera_kin · Z``.
         residual: m, RMS field-of-view displacement of ``K_i · Z`` vs ``P · M_i``.
         n_frames: accepted frames the solve used.
+        z_sd: (translation m, rotation rad) the posterior sd of ``Z``'s worst-determined
+            translation and rotation directions (the solve's conditioning: near the prior sds
+            where the poses cannot separate ``Z`` from ``P``).
     """
 
     T_world_model: np.ndarray
     T_camera_correction: np.ndarray
     residual: float
     n_frames: int
+    z_sd: tuple[float, float] = (math.nan, math.nan)
 
+
+_FOV_CENTRE = np.array([0.0, 0.0, 0.0115])
+"""(3,) m, scanner frame: the field-of-view centre at the mid working distance (its velocity is
+the stamp-offset regressor)."""
 
 _FOV_PROBE = np.array([[x, y, 0.0115] for x in (-0.008, 0.0, 0.008) for y in (-0.0066, 0.0, 0.0066)])
 """(9, 3) m, scanner frame: a 3 × 3 grid over the field of view at the mid working distance."""
@@ -221,6 +284,68 @@ def depth_points(depth: np.ndarray, K: np.ndarray, depth_min: float = DEPTH_MIN,
     y = (v - K[1, 2]) / K[1, 1]
     x = (u - K[0, 2] - K[0, 1] * y) / K[0, 0]
     return np.stack([x * z, y * z, z], axis=1)
+
+
+def _skew(v: np.ndarray) -> np.ndarray:
+    """(n, 3, 3) cross-product matrices of ``v`` (n, 3)."""
+    z = np.zeros(len(v))
+    return np.stack([np.stack([z, -v[:, 2], v[:, 1]], -1), np.stack([v[:, 2], z, -v[:, 0]], -1),
+                     np.stack([-v[:, 1], v[:, 0], z], -1)], 1)
+
+
+def _solve_anchor(K: np.ndarray, M: np.ndarray, cfg: RegistrationConfig,
+                  iterations: int = 3) -> tuple[np.ndarray, np.ndarray, float, tuple[float, float]]:
+    """Regularised AX = YB: ``K_i · Z ≈ P · M_i`` over the field-of-view probe points.
+
+    Gauss–Newton on ``Z ← Z · Exp(ζ)`` (scanner side) and ``P ← Exp(π) · P`` (world side, about
+    the probed points' centroid) from the identity, with a Gaussian prior on Z (sds
+    ``anchor_prior_translation`` / ``anchor_prior_rotation``; P is free: it is always observed)
+    and point noise ``anchor_noise``. Where the poses' rotations cannot separate Z from P (a
+    sweep about one axis) the prior keeps Z near identity and P becomes the placement that best
+    agrees with the kinematic poses on average.
+
+    Args:
+        K: (n, 4, 4) kinematic poses; M: (n, 4, 4) registered (model-frame) poses.
+
+    Returns:
+        (P (4, 4), Z (4, 4), RMS residual m, posterior sd of Z's worst (translation m, rotation
+        rad) direction after marginalising P).
+    """
+    x = _FOV_PROBE
+    n, m = len(K), len(x)
+    P, Z = np.eye(4), np.eye(4)
+    prior = np.concatenate([np.full(3, 1.0 / cfg.anchor_prior_rotation ** 2),
+                            np.full(3, 1.0 / cfg.anchor_prior_translation ** 2)])
+    w = 1.0 / cfg.anchor_noise ** 2
+    zeta_total = np.zeros(6)
+    for _ in range(iterations):
+        KZ = np.einsum("nij,jk->nik", K, Z)
+        a = np.einsum("nij,mj->nmi", KZ[:, :3, :3], x) + KZ[:, None, :3, 3]         # (n, m, 3)
+        b = np.einsum("ij,nmj->nmi", P[:3, :3], np.einsum("nij,mj->nmi", M[:, :3, :3], x) + M[:, None, :3, 3]) \
+            + P[:3, 3]
+        centre = b.reshape(-1, 3).mean(axis=0)
+        r = (a - b).reshape(-1, 3)                                                  # (n m, 3)
+        Jz = np.concatenate([np.einsum("nij,mjk->nmik", KZ[:, :3, :3], -_skew(x)).reshape(-1, 3, 3),
+                             np.repeat(KZ[:, :3, :3], m, axis=0)], axis=2)           # (n m, 3, 6)
+        Jp = np.concatenate([_skew(b.reshape(-1, 3) - centre), -np.broadcast_to(np.eye(3), (n * m, 3, 3))], axis=2)
+        J = np.concatenate([Jz, Jp], axis=2).reshape(-1, 12)
+        H = w * J.T @ J
+        g = w * J.T @ r.reshape(-1)
+        H[:6, :6] += np.diag(prior)
+        g[:6] += prior * zeta_total
+        step = -np.linalg.solve(H, g)
+        zeta, pi = step[:6], step[6:]
+        zeta_total += zeta
+        Z = Z @ make_pose(so3_exp(zeta[:3]), zeta[3:])
+        Pc = make_pose(so3_exp(pi[:3]), pi[3:] + centre - so3_exp(pi[:3]) @ centre)
+        P = Pc @ P
+    d = np.einsum("nij,jk->nik", K, Z) - np.einsum("ij,njk->nik", P, M)
+    disp = x @ np.swapaxes(d[:, :3, :3], 1, 2) + d[:, None, :3, 3]
+    residual = float(np.sqrt(np.mean(np.einsum("nij,nij->ni", disp, disp))))
+    S = H[:6, :6] - H[:6, 6:] @ np.linalg.solve(H[6:, 6:], H[6:, :6])              # Z's information
+    cov = np.linalg.inv(S)
+    sd = (float(np.sqrt(np.linalg.eigvalsh(cov[3:, 3:])[-1])), float(np.sqrt(np.linalg.eigvalsh(cov[:3, :3])[-1])))
+    return P, Z, residual, sd
 
 
 def _se3_log(T: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -375,8 +500,42 @@ class PoseCorrector:
         the data of :meth:`anchor`."""
         self.rejected.clear()
         self._skips = 0
+        self._motion_skips = 0
         self._tracking = False
+        self._path: SeedPath | None = None
+        self._seed_offset = 0.0
+        self._path_cache: np.ndarray | None = None
+        n = max(1, int(round(self.cfg.stamp_offset_max / self.cfg.stamp_step)))
+        self._grid = np.arange(-n, n + 1) * self.cfg.stamp_step       # s, candidate offsets
+        self._cost = np.zeros(len(self._grid))
+        self._evidence = 0.0
+        self._n_evidence = 0
+        self._sd = self.cfg.stamp_offset_max
+        self.stamp_offset = 0.0
+        """s, the stamp-offset estimate δ̂ (true capture ≈ frame stamp + δ̂ on the joint clock);
+        0 until ``stamp_min_evidence`` is reached."""
         self.last_report: RegistrationReport | None = None
+
+    @property
+    def stamp_established(self) -> bool:
+        """True once the evidence frames' path motions reach ``stamp_min_evidence`` (root-sum-square)."""
+        return (self.cfg.stamp_estimation and self._n_evidence >= self.cfg.stamp_min_frames
+                and self._evidence >= self.cfg.stamp_min_evidence ** 2)
+
+    @property
+    def stamp_offset_sd(self) -> float:
+        """s, the uncertainty of the stamp offset: ``stamp_offset_max`` until the estimate is
+        established, then the fit's standard error from the cost's curvature at its minimum
+        (per-frame residual floored at ``stamp_noise``)."""
+        return self._sd if self.stamp_established else self.cfg.stamp_offset_max
+
+    @property
+    def stamp_shift_ns(self) -> int:
+        """int ns: look the next frame's kinematic seed up at its stamp plus this (δ̂; 0 while
+        disabled or not established)."""
+        if not (self.cfg.enabled and self.stamp_established):
+            return 0
+        return int(round(self.stamp_offset * 1e9))
 
     def apply(self, T_world_camera_kin: np.ndarray) -> np.ndarray:
         """(4, 4) the kinematic pose with the current offset applied (the prediction)."""
@@ -390,15 +549,23 @@ class PoseCorrector:
         return T_world_camera @ invert_pose(T_kin)
 
     def correct(self, points_scanner: np.ndarray, T_world_camera_kin: np.ndarray,
-                model_cloud: np.ndarray) -> tuple[np.ndarray, RegistrationReport]:
+                model_cloud: np.ndarray, seed_path: SeedPath | None = None,
+                seed_shift_ns: int = 0) -> tuple[np.ndarray, RegistrationReport]:
         """The pose to integrate this frame with.
 
         Args:
             points_scanner: (n, 3) m, the frame's valid points in the scanner frame
                 (:func:`depth_points`).
-            T_world_camera_kin: (4, 4) the kinematic capture pose.
+            T_world_camera_kin: (4, 4) the kinematic capture pose (looked up at the frame's
+                stamp + ``seed_shift_ns``).
             model_cloud: (N, 3) m, the accumulated model in world (``TriStateMemory.cloud()``,
                 before this frame is integrated).
+            seed_path: the kinematic path around the frame: maps offsets (k,) int ns from the
+                frame's stamp to the kinematic poses (k, 4, 4) looked up there (the same joint
+                clock and FK as the seed, without per-frame noise); None = at rest. The
+                stamp-offset fit, the motion guard and the transient rule use it.
+            seed_shift_ns: int ns, the shift the seed was looked up with (normally
+                :attr:`stamp_shift_ns`; 0 when that stamp could not be bracketed).
 
         Returns:
             (T_world_camera (4, 4), :class:`RegistrationReport`). Raises ValueError for a
@@ -418,6 +585,9 @@ class PoseCorrector:
                 raise ValueError(f"{name} must be (n, 3), got shape {a.shape}")
         if not np.all(np.isfinite(src)):
             raise ValueError("points_scanner holds non-finite coordinates")
+        self._path = seed_path
+        self._seed_offset = int(seed_shift_ns) * 1e-9
+        self._path_cache: np.ndarray | None = None
         T_pred = self.apply(T_kin)
         T_out, report = self._register(src, T_kin, T_pred, model, t0)
         self.last_report = report
@@ -429,40 +599,117 @@ class PoseCorrector:
         Registration keeps frames consistent with the model but the model sits wherever the
         first frames put it. With constant errors the registered poses ``M_i`` (model frame) and
         the kinematic ones ``K_i`` relate as ``K_i · Z = P · M_i`` (``Z`` the camera-side
-        hand-eye residual, ``P = T_world_model``): an AX = YB problem, solved by the hand-eye
-        solver of :mod:`oralscan.calibration.handeye` over up to ``anchor_max_frames`` evenly
-        spaced accepted frames (Park–Martin, then ``P`` averaged over the frames). None when
-        ``anchor`` is off, fewer than ``anchor_min_frames`` were accepted, the rotations are too alike to separate
-        ``Z`` from ``P`` (``HandEyeDegenerateError``), or constant offsets do not explain the
-        poses (RMS field-of-view residual > ``anchor_max_residual``: drift, or time-varying
-        errors, where the first frames' placement is the better anchor).
+        hand-eye residual, ``P = T_world_model``): an AX = YB problem, solved over up to
+        ``anchor_max_frames`` evenly spaced accepted frames by :func:`_solve_anchor` (Gauss–Newton
+        with a prior on ``Z``: directions the rotations cannot separate stay near ``Z = I`` and
+        ``P`` takes the placement the kinematic poses agree on; ``AnchorEstimate.z_sd`` reports
+        how well ``Z`` was determined). None when ``anchor`` is off, fewer than
+        ``anchor_min_frames`` were accepted, or constant offsets do not explain the poses (RMS
+        field-of-view residual > ``anchor_max_residual``: drift, joint bias or other
+        configuration- or time-varying errors, where the first frames' placement is kept).
         """
-        from oralscan.calibration.handeye import HandEyeDegenerateError, estimate_T_base_phantom, solve_hand_eye
-
         c = self.cfg
         if not c.anchor or len(self.pairs) < c.anchor_min_frames:
             return None
         pick = np.unique(np.linspace(0, len(self.pairs) - 1, min(c.anchor_max_frames, len(self.pairs))).astype(int))
         K = np.array([self.pairs[i][0] for i in pick])
         M = np.array([self.pairs[i][1] for i in pick])
-        try:
-            Z = solve_hand_eye(K, M).X
-        except HandEyeDegenerateError:
+        P, Z, residual, sd = _solve_anchor(K, M, c)
+        if residual > c.anchor_max_residual:
             return None
-        P = estimate_T_base_phantom(K, M, Z)
-        d = np.einsum("nij,jk->nik", K, Z) - np.einsum("ij,njk->nik", P, M)     # K Z − P M
-        disp = _FOV_PROBE @ np.swapaxes(d[:, :3, :3], 1, 2) + d[:, None, :3, 3]   # (n, 9, 3)
-        residual = float(np.sqrt(np.mean(np.einsum("nij,nij->ni", disp, disp))))
-        return AnchorEstimate(P, Z, residual, len(pick)) if residual <= c.anchor_max_residual else None
+        return AnchorEstimate(P, Z, residual, len(pick), sd)
 
     def _reject(self, reason: str, T_pred: np.ndarray, t0: float, **info) -> tuple[np.ndarray, RegistrationReport]:
+        c = self.cfg
         self.rejected[reason] += 1
         self._tracking = reason in ("high_rmse", "degenerate", "correction_too_large")
         ot, orot = self._offset_size()
-        integrate = not (self.cfg.skip_inconsistent and reason in INCONSISTENT and self._skips < self.cfg.max_skips)
-        self._skips = 0 if integrate else self._skips + 1
+        motion = self._motion() if c.motion_guard else 0.0
+        if reason in INCONSISTENT:
+            integrate = not (c.skip_inconsistent and self._skips < c.max_skips)
+            self._skips = 0 if integrate else self._skips + 1
+        else:                                      # unchecked: guard it against the stamp uncertainty
+            integrate = not (motion > c.max_unverified and self._motion_skips < c.max_motion_skips)
+            self._motion_skips = 0 if integrate else self._motion_skips + 1
         return T_pred, RegistrationReport("rejected", reason, integrate, offset_translation=ot,
-                                          offset_rotation=orot, elapsed_s=time.perf_counter() - t0, **info)
+                                          offset_rotation=orot, motion=motion, stamp_offset=self.stamp_offset,
+                                          elapsed_s=time.perf_counter() - t0, **info)
+
+    def _path_points(self) -> np.ndarray | None:
+        """(k + 1, 3) m: the field-of-view centre on the seed path at the search grid's offsets
+        and (last row) at the seed's own shift; None without a path or at rest (the path's ends
+        within 1 µm of the seed). Evaluated at most once per frame."""
+        if self._path is None:
+            return None
+        if self._path_cache is None:
+            offs = np.append(self._grid[[0, -1]], self._seed_offset)
+            ends = self._fov_centres(offs)
+            if np.max(np.linalg.norm(ends[:2] - ends[2], axis=1)) < 1e-6:
+                self._path_cache = np.empty((0, 3))
+            else:
+                self._path_cache = self._fov_centres(np.append(self._grid, self._seed_offset))
+        return self._path_cache if len(self._path_cache) else None
+
+    def _fov_centres(self, offsets_s: np.ndarray) -> np.ndarray:
+        T = np.asarray(self._path(np.round(offsets_s * 1e9).astype(np.int64)), dtype=np.float64)
+        if T.shape != (len(offsets_s), 4, 4) or not np.all(np.isfinite(T)):
+            raise ValueError(f"seed_path must return finite ({len(offsets_s)}, 4, 4) poses, got shape {T.shape}")
+        return T[:, :3, :3] @ _FOV_CENTRE + T[:, :3, 3]
+
+    def _motion(self) -> float:
+        """m: how far the field-of-view centre's path moves within the stamp uncertainty
+        (``stamp_offset_sd``) of the seed — what an unknown stamp error could misplace the frame by."""
+        p = self._path_points()
+        if p is None:
+            return 0.0
+        d = np.linalg.norm(p[:-1] - p[-1], axis=1)
+        near = np.abs(self._grid - self._seed_offset)
+        sd = self.stamp_offset_sd
+        window = near <= sd
+        if not np.any(window) or sd < self.cfg.stamp_step:   # interpolate within one grid step
+            k = np.argsort(near)[:2]
+            return float(np.max(d[k]) * min(1.0, sd / self.cfg.stamp_step))
+        return float(np.max(d[window]))
+
+    def _stamp_evidence(self, T: np.ndarray, T_pred: np.ndarray) -> None:
+        """Fold an accepted frame into the stamp-offset fit. Under a candidate offset δ_k the
+        frame's field-of-view centre belongs at the path point ``p(δ_k)`` (plus the offset), so
+        the registration's correction ``e = (T − T_pred) · c`` should equal ``p(δ_k) − p(δ_seed)``;
+        each grid point's cost adds the squared difference, capped at ``stamp_max_residual²``
+        (robust: a wrong ICP minimum cannot pull δ̂). A velocity × δ model would not do: the
+        joint-space segments start and stop within a stamp offset, so the velocity at the
+        frame is not the velocity over the offset. Frames whose path moves less than
+        ``stamp_min_motion`` carry no evidence."""
+        c = self.cfg
+        p = self._path_points() if c.stamp_estimation else None
+        if p is None:
+            return
+        d = p[:-1] - p[-1]                                     # (k, 3) path motion per candidate
+        motion = float(np.max(np.linalg.norm(d, axis=1)))
+        if motion < c.stamp_min_motion:
+            return
+        e = (T[:3, :3] - T_pred[:3, :3]) @ _FOV_CENTRE + (T[:3, 3] - T_pred[:3, 3])
+        r2 = np.einsum("ij,ij->i", e - d, e - d)
+        self._cost += np.minimum(r2, c.stamp_max_residual ** 2)
+        self._evidence += motion ** 2
+        self._n_evidence += 1
+        if self.stamp_established:
+            self._fit_stamp()
+
+    def _fit_stamp(self) -> None:
+        """δ̂ = the cost's minimum over the grid, refined by a parabola through it and its
+        neighbours; its standard error from that parabola's curvature."""
+        c = self.cfg
+        J, h = self._cost, c.stamp_step
+        k = int(np.argmin(J))
+        self.stamp_offset, self._sd = float(self._grid[k]), c.stamp_offset_max
+        if 0 < k < len(J) - 1:
+            curv = (J[k - 1] - 2.0 * J[k] + J[k + 1]) / h ** 2          # d²J/dδ²
+            if curv > 0.0:
+                shift = float(np.clip(0.5 * (J[k - 1] - J[k + 1]) / (curv * h), -0.5, 0.5)) * h
+                self.stamp_offset = float(self._grid[k] + shift)
+                noise = max(J[k] / self._n_evidence, c.stamp_noise ** 2)
+                self._sd = min(c.stamp_offset_max, math.sqrt(noise / (0.5 * curv)))
 
     def _offset_size(self) -> tuple[float, float]:
         return float(np.linalg.norm(self.T_corr[:3, 3])), rotation_angle(self.T_corr[:3, :3])
@@ -513,15 +760,23 @@ class PoseCorrector:
                 or rotation_angle(measured[:3, :3]) > c.max_rotation):
             return self._reject("correction_too_large", T_pred, t0, **info)
         self.accepted += 1
-        self._skips = 0
+        self._skips = self._motion_skips = 0
         self._tracking = True                                 # the prediction was within reach
-        self.pairs.append((T_kin.copy(), _orthonormal(T)))
-        if info["displacement"] >= c.min_update:
+        T = _orthonormal(T)
+        self.pairs.append((T_kin.copy(), T))
+        # A frame moving so fast that the stamp uncertainty alone could explain its correction
+        # is integrated with its own registration but does not move the offset (the error is
+        # transient: it goes when the arm stops).
+        motion = self._motion() if c.stamp_estimation else 0.0
+        transient = motion > c.min_update
+        self._stamp_evidence(T, T_pred)
+        if not transient and info["displacement"] >= c.min_update:
             self.T_corr = _orthonormal(self.T_corr @ _scaled(invert_pose(self.T_corr) @ measured, c.gain))
             self.updates += 1
         ot, orot = self._offset_size()
-        return self.apply(T_kin), RegistrationReport("accepted", offset_translation=ot, offset_rotation=orot,
-                                                     elapsed_s=time.perf_counter() - t0, **info)
+        return (T.copy() if transient else self.apply(T_kin)), RegistrationReport(
+            "accepted", offset_translation=ot, offset_rotation=orot, motion=motion, stamp_offset=self.stamp_offset,
+            elapsed_s=time.perf_counter() - t0, **info)
 
     def _icp(self, source: o3d.geometry.PointCloud, target: o3d.geometry.PointCloud, T: np.ndarray,
              stages: tuple[float, ...]):

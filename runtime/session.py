@@ -9,8 +9,10 @@ all drive the same object. One :meth:`ScanSession.step`:
    the hand-eye); a stamp the history cannot bracket is **dropped**: counted in
    :attr:`ScanSession.drops` by reason (stale, future, gap, empty; ``out_of_order`` for a frame
    not newer than the last one used), ``None`` returned, nothing changed;
-3. with a :class:`~oralscan.runtime.registration.PoseCorrector` (optional), registers the frame
-   to the accumulated model: the corrected pose replaces the kinematic one for the memory update
+3. with a :class:`~oralscan.runtime.registration.PoseCorrector` (optional), looks the
+   kinematic seed up at the stamp plus the corrector's stamp-offset estimate
+   (:attr:`~oralscan.runtime.registration.PoseCorrector.stamp_shift_ns`; at the stamp itself when
+   the history cannot bracket that) and registers the frame to the accumulated model: the corrected pose replaces the kinematic one for the memory update
    and the recorded capture pose; a frame the corrector says not to integrate is dropped (reason
    ``registration``; the corrector's state still advanced). Proprioception, the TCP and the
    targets stay kinematic;
@@ -51,9 +53,9 @@ from oralscan.runtime.memory import MemoryConfig, TriStateMemory, UpdateStats
 from oralscan.runtime.observation import (OBS_SPEC, DepthFrame, build_proprio, check_depth,
                                           check_intrinsics)
 from oralscan.runtime.policy import Policy
-from oralscan.runtime.pose_history import (CapturePoseResolver, DropCounter, ForwardKinematics,
-                                           JointStateHistory)
-from oralscan.runtime.registration import AnchorEstimate, PoseCorrector, RegistrationReport, depth_points
+from oralscan.runtime.pose_history import (CapturePoseResolver, DropCounter, ForwardKinematics, JointSample,
+                                           JointStateHistory, StampError)
+from oralscan.runtime.registration import AnchorEstimate, PoseCorrector, RegistrationReport, SeedPath, depth_points
 from oralscan.runtime.workspace import WorkspaceConfig, clamp_to_workspace
 
 __all__ = ["GateConfig", "GateState", "DecisionGate", "SessionConfig", "SessionError", "StepRecord",
@@ -288,6 +290,26 @@ class ScanSession:
         P = est.T_world_model
         return (np.asarray(cloud, dtype=np.float64) @ P[:3, :3].T + P[:3, 3]).astype(np.float32), est
 
+    def _seed_path(self, history: JointStateHistory, stamp_ns: int, fallback: JointSample) -> SeedPath:
+        """The kinematic path around a frame stamped ``stamp_ns`` (the corrector's stamp-offset
+        evidence): offsets (k,) int ns → T_world_scanner (k, 4, 4) from :meth:`_path_joints`;
+        a stamp after the newest joint state takes the newest, any other unbracketed one
+        ``fallback`` (the seed's joints)."""
+        def path(offsets_ns: np.ndarray) -> np.ndarray:
+            out = np.empty((len(offsets_ns), 4, 4))
+            for i, d in enumerate(offsets_ns):
+                try:
+                    joints = self._path_joints(history, int(stamp_ns) + int(d))
+                except StampError as exc:
+                    joints = history.latest() if exc.reason == "future" else fallback
+                out[i] = self.T_world_base @ self.kinematics.fk(joints.q, "scanner")
+            return out
+        return path
+
+    def _path_joints(self, history: JointStateHistory, stamp_ns: int) -> JointSample:
+        """The joint state the capture-pose lookup pairs with ``stamp_ns`` (raises StampError)."""
+        return history.at(stamp_ns)
+
     def tcp_pose(self, q: np.ndarray) -> np.ndarray:
         """(4, 4) T_world_tcp at joints ``q`` (7,) rad."""
         return self.T_world_base @ self.kinematics.fk(q, "tcp")
@@ -309,7 +331,14 @@ class ScanSession:
         depth = check_depth(frame.depth)
         K = check_intrinsics(frame.K)
         t0 = time.perf_counter()
-        captured = self._resolver.resolve(history, frame.stamp_ns, self.drops)
+        correcting = self.corrector is not None and self.corrector.cfg.enabled
+        shift = self.corrector.stamp_shift_ns if correcting else 0
+        captured = None
+        if shift:   # the seed at stamp + δ̂ (the estimated stamp offset); unshifted if not bracketed
+            captured = self._resolver.resolve(history, int(frame.stamp_ns) + shift, DropCounter())
+            shift = shift if captured is not None else 0
+        if captured is None:
+            captured = self._resolver.resolve(history, frame.stamp_ns, self.drops)
         if captured is None:
             return None
         if self.last_record is not None and int(frame.stamp_ns) <= self.last_record.frame_stamp_ns:
@@ -317,10 +346,11 @@ class ScanSession:
             return None
         T_kin = captured.T_world_scanner
         T_cam, reg = T_kin, None
-        if self.corrector is not None and self.corrector.cfg.enabled:
+        if correcting:
             c = self.corrector.cfg
             T_cam, reg = self.corrector.correct(depth_points(depth, K, c.depth_min, c.depth_max), T_kin,
-                                                self.memory.cloud())
+                                                self.memory.cloud(),
+                                                self._seed_path(history, frame.stamp_ns, captured.joints), shift)
             if not reg.integrate:
                 self.drops.count("registration")
                 return None

@@ -48,7 +48,7 @@ from oralscan.runtime.kinematics import Kinematics
 from oralscan.runtime.observation import DepthFrame
 from oralscan.runtime.policy import Policy
 from oralscan.runtime.pose_history import (CapturedPose, CapturePoseResolver, DropCounter, JointHistoryConfig,
-                                           JointStateHistory, StampError)
+                                           JointSample, JointStateHistory, StampError)
 from oralscan.runtime.registration import AnchorEstimate, PoseCorrector, RegistrationReport
 from oralscan.runtime.session import DecisionGate, ScanSession, SessionConfig, StepRecord
 from oralscan.sim_twin.metrics import episode_metrics, is_success, lower_tail_quantile
@@ -150,7 +150,8 @@ class PoseErrorModel:
                           else Kinematics(T_flange_scanner=kinematics.T_flange_scanner @ E,
                                           T_scanner_tcp=kinematics.T_scanner_tcp))
         self._bias = np.asarray(errors.joint_bias, dtype=np.float64)
-        self._offset_ns = int(round(errors.stamp_offset * 1e9))
+        self.offset_ns = int(round(errors.stamp_offset * 1e9))
+        """int ns, the injected stamp offset."""
         self._seed = seed
         self.reset()
 
@@ -170,7 +171,7 @@ class PoseErrorModel:
             StampError: the (offset) stamp is not bracketed by the history.
         """
         e = self.errors
-        q = history.at(int(stamp_ns) + self._offset_ns).q + self._bias
+        q = history.at(int(stamp_ns) + self.offset_ns).q + self._bias
         T = self.T_world_base @ self._believed.fk(q, "scanner")
         tau = (int(stamp_ns) - self._start_ns) * 1e-9
         if any(e.drift_rotation_rate):
@@ -257,19 +258,18 @@ class SurfaceFit:
 
 
 class _BelievedPoseResolver(CapturePoseResolver):
-    """Capture pose = the believed pose (errors applied); the true one is kept for the log."""
+    """Capture pose = the believed pose (errors applied) at the lookup stamp; its joint state is
+    the one the runtime pairs the frame with (the stamp offset applied, no bias: the velocity
+    the runtime sees)."""
 
     def __init__(self, model: PoseErrorModel, kinematics: Kinematics) -> None:
         super().__init__(kinematics, model.T_world_base)
         self._model = model
-        self.T_true: np.ndarray | None = None
-        """(4, 4) the true pose of the last resolved frame."""
 
     def resolve(self, history: JointStateHistory, stamp_ns: int, drops: DropCounter) -> CapturedPose | None:
         try:
             T_kin, _ = self._model.believed_pose(history, stamp_ns)
-            self.T_true = self._model.true_pose(history, stamp_ns)
-            joints = history.at(stamp_ns)
+            joints = history.at(int(stamp_ns) + self._model.offset_ns)
         except StampError as exc:
             drops.count(exc.reason)
             return None
@@ -296,7 +296,7 @@ class PerturbedScanSession(ScanSession):
         super().__init__(policy, kinematics, cfg, T_world_base, corrector)
         self.error_model = PoseErrorModel(kinematics, errors, self.T_world_base, seed)
         self.log = PoseLog()
-        self._resolver = self._believed = _BelievedPoseResolver(self.error_model, kinematics)
+        self._resolver = _BelievedPoseResolver(self.error_model, kinematics)
 
     def reset(self, workspace, success_fn=None, start_ns: int = 0) -> None:
         """As :meth:`ScanSession.reset`; also resets the errors' clock (``start_ns``) and the
@@ -305,6 +305,11 @@ class PerturbedScanSession(ScanSession):
         self.error_model.reset(start_ns)
         self.log = PoseLog()
 
+    def _path_joints(self, history: JointStateHistory, stamp_ns: int) -> JointSample:
+        """The runtime's joint clock is off by the injected stamp offset (the corrector's seed
+        path sees the same joint states as its seed)."""
+        return history.at(int(stamp_ns) + self.error_model.offset_ns)
+
     def step(self, frame: DepthFrame, history: JointStateHistory) -> StepRecord | None:
         """As :meth:`ScanSession.step`, with the perturbed capture pose; logs the poses of an
         integrated frame and every registration report."""
@@ -312,8 +317,8 @@ class PerturbedScanSession(ScanSession):
         record = super().step(frame, history)
         if self.corrector is not None and self.corrector.last_report is not before:
             self.log.reports.append(self.corrector.last_report)
-        if record is not None:
-            self.log.T_true.append(self._believed.T_true)
+        if record is not None:      # the scanner rendered from the true pose at the frame's stamp
+            self.log.T_true.append(self.error_model.true_pose(history, frame.stamp_ns))
             self.log.T_kin.append(record.T_world_scanner_kinematic)
             self.log.T_used.append(record.T_world_scanner_capture)
         return record

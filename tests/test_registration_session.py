@@ -172,9 +172,12 @@ def test_anchor_recovers_a_constant_handeye_error_in_world(world):
     K, M = _anchor_data(60, P, Z, rng)
     assert corrector.anchor() is None                     # nothing accepted yet
     corrector.pairs = list(zip(K, M))
-    assert PoseCorrector(RegistrationConfig(enabled=True)).anchor() is None   # off by default
+    off = PoseCorrector(RegistrationConfig(enabled=True, anchor=False))
+    off.pairs = list(zip(K, M))
+    assert off.anchor() is None                           # switched off
     est = corrector.anchor()
     assert est is not None and est.n_frames == corrector.cfg.anchor_max_frames
+    assert est.z_sd[0] < 5e-5 and est.z_sd[1] < 5e-3      # well conditioned: rotations about every axis
     np.testing.assert_allclose(est.T_world_model, P, atol=1e-4)   # of 1.4 mm, 5 mrad
     np.testing.assert_allclose(est.T_camera_correction, Z, atol=1e-4)
     assert est.residual < 3e-5
@@ -188,12 +191,17 @@ def test_anchor_recovers_a_constant_handeye_error_in_world(world):
     assert len(session.memory.cloud()) == len(cloud)      # the memory is unchanged
 
 
-def test_anchor_refuses_poses_it_cannot_separate_or_explain():
+def test_anchor_reports_what_it_cannot_separate_and_refuses_what_it_cannot_explain():
     rng = np.random.default_rng(2)
     P = make_pose(np.eye(3), np.array([0.001, 0.0, 0.0]))
     corrector = PoseCorrector(RegistrationConfig(enabled=True, anchor=True))
-    corrector.pairs = list(zip(*_anchor_data(40, P, np.linalg.inv(E), rng, axes="z")))
-    assert corrector.anchor() is None                     # one rotation axis: Z and P mix
+    K, M = _anchor_data(40, P, np.linalg.inv(E), rng, axes="z")
+    corrector.pairs = list(zip(K, M))
+    est = corrector.anchor()           # one rotation axis: Z's translation along it mixes with P's
+    assert est is not None and est.z_sd[0] > 0.5 * corrector.cfg.anchor_prior_translation
+    # the placement still agrees with the kinematic poses on average (the prior keeps Z small)
+    assert np.linalg.norm(est.T_camera_correction[:3, 3]) < 1e-3
+    assert est.residual < corrector.cfg.anchor_max_residual
     K, M = _anchor_data(40, P, np.linalg.inv(E), rng)
     drift = [make_pose(np.eye(3), np.array([0.0, 0.0, 3e-5 * i])) for i in range(40)]  # grows to 1.2 mm
     corrector.pairs = [(k, d @ m) for k, d, m in zip(K, drift, M)]
