@@ -112,14 +112,16 @@ class RunSummary:
     perception: dict[str, Any] = field(default_factory=dict)
     latency: dict[str, Any] = field(default_factory=dict)
     counters: dict[str, Any] = field(default_factory=dict)
-    recording: str = ""
+    recording: str = ""                               # the newest scan's MCAP
+    anchored: bool = False                            # the last reconstruction was re-anchored
     priority_error: str | None = None
 
     def as_dict(self) -> dict[str, Any]:
         return dict(termination=self.termination, steps=self.steps, faults=self.faults,
                     faults_total=self.faults_total,
                     control=self.control, perception=self.perception, latency=self.latency,
-                    counters=self.counters, recording=self.recording, priority_error=self.priority_error)
+                    counters=self.counters, recording=self.recording, anchored=self.anchored,
+                    priority_error=self.priority_error)
 
 
 class _LeashedSetpoint:
@@ -320,6 +322,7 @@ class RuntimeService:
         self._worker_enabled = threading.Event()
         self._next_voxels_ns = 0                      # earliest stamp of the next MemoryVoxels
 
+        self._final_cloud: threading.Thread | None = None  # publishes the last scan's reconstruction
         self._recorder: Recorder | None = None
         self._scans_started = 0                       # scan/start accepted in this service run
         self._rotations: deque[tuple[int, Path]] = deque()  # (stamp ns, next file): recorder thread
@@ -459,6 +462,8 @@ class RuntimeService:
         self.supervisor.set_workspace(WorkspaceFrame(
             p_base_centre=(self.T_base_world @ np.r_[self.workspace.centre_array, 1.0])[:3],
             R_base_world=self.T_base_world[:3, :3]))
+        if self._final_cloud is not None:  # the last scan's reconstruction is out before a reset
+            self._final_cloud.join()
         self.session.reset(self.workspace)
         self.gate.reset()
         self._termination = None
@@ -531,9 +536,26 @@ class RuntimeService:
         self.supervisor.scan.finished(termination)
         self.summary.termination = termination
         self.summary.steps = self.session.steps
-        self._publish_cloud(time.time_ns())
+        self._final_cloud = threading.Thread(target=self._publish_reconstruction, name="reconstruction",
+                                             daemon=True)
+        self._final_cloud.start()
         self.supervisor.scan.retract()
         self._plan_retract()
+
+    def _publish_reconstruction(self) -> None:
+        """Thread: the scan's last ``cloud`` is :meth:`ScanSession.reconstruction` — the memory's
+        cloud re-anchored by the pose corrector's scan-end solve when it can tell where the model
+        sits, else the cloud as is. Off the control loop (the solve takes milliseconds or more);
+        it waits for a perception step still running, and the next scan's start waits for it."""
+        deadline = time.monotonic() + self.cfg.perception.step_timeout_s
+        while self._worker_busy_since is not None and time.monotonic() < deadline:
+            time.sleep(0.005)
+        if self.session.memory is None:
+            return
+        cloud, anchor = self.session.reconstruction()
+        now = time.time_ns()
+        self._publish("cloud", protocol.pointcloud2(now, cloud, "world"), now)
+        self.summary.anchored = anchor is not None
 
     def _plan_retract(self) -> None:
         """Head for the retract goal: ``retract_height`` straight up (world) from where the
@@ -1089,6 +1111,8 @@ class RuntimeService:
             self.ticker.stop()
         self._worker_stop.set()
         self._worker_enabled.set()
+        if self._final_cloud is not None:
+            self._final_cloud.join(timeout=self.cfg.perception.step_timeout_s + 5.0)
         self._publish("status", self._status_msg(time.time_ns()), time.time_ns())
         self._record_stop.set()
         for t in self._threads:

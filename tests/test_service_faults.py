@@ -524,3 +524,35 @@ def test_malformed_and_oversized_inputs_leave_the_recording_readable(rig):
     assert [(n["key"], n["bytes"]) for n in notes] == [
         (KEYS.estop, len(oversized)), (KEYS.estop, 3), (KEYS.tooth_coverage, 4)], notes
     assert all(n["reason"] for n in notes)
+
+
+def test_scan_end_publishes_the_sessions_reconstruction(rig, monkeypatch):
+    """The scan's last cloud is ScanSession.reconstruction() (re-anchored when the pose corrector
+    can tell where the model sits), not the raw memory cloud: here a reconstruction shifted by
+    1 m stands in for an anchor, so the test can tell the two apart."""
+    session = rig.service.session
+    real = session.reconstruction
+
+    def shifted():
+        cloud, _ = real()
+        return cloud + np.float32([1.0, 0.0, 0.0]), None
+    monkeypatch.setattr(session, "reconstruction", shifted)
+    rig.to_scanning()
+    mark = rig.mark()
+    rig.query(KEYS.scan_stop)
+    wait_for(lambda: rig.status()["state"] in ("retract", "idle"), 10.0, "scan stopped")
+
+    def last_cloud():
+        clouds = [m for m in _safe_read(rig.recordings()[-1])
+                  if m.topic == "/oralscan/runtime/cloud" and m.log_time_ns >= mark[0]]
+        return clouds[-1] if clouds else None
+    def shows_the_reconstruction() -> bool:  # a periodic cloud of the last step may come first
+        m = last_cloud()
+        if m is None or rig.service._worker_busy_since is not None:
+            return False
+        points = protocol.pointcloud2_arrays(m.msg)[1]
+        expected = real()[0] + np.float32([1.0, 0.0, 0.0])
+        return points.shape == expected.shape and np.allclose(points, expected, atol=1e-6)
+    wait_for(shows_the_reconstruction, 10.0, "the scan-end cloud (the reconstruction) in the recording")
+    assert rig.service.summary.anchored is False
+    rig.to_idle()

@@ -45,6 +45,10 @@ FR3_STALENESS = {"safety.staleness": {"joint_state_hold_s": STALE_HOLD_MS / 1e3,
                                       "joint_state_fault_s": STALE_FAULT_MS / 1e3}}
 STEP_TIMEOUT_MS = 1000.0                                             # [perception].step_timeout_s
 GATE_MAX_MS = 500.0                                                  # DecisionGate: 0.5 s at most
+# The raising tests count from the previous step's frame stamp: the failing step's frame comes
+# at most GATE_MAX_MS later, and its memory update and observation run before the policy call
+# raises; 100 ms is twice the 50 ms perception budget, for this loaded 2-core host.
+TO_POLICY_CALL_MS = 100.0
 
 
 
@@ -420,7 +424,7 @@ def test_policy_raising_runtime_error_faults(bench):
     try:
         t = run.monitor.steps[-1][0]
         run.observe("policy raises RuntimeError", t, 30.0, expected="FAULT (external_fault: perception)",
-                    rules=("external_fault",), deadline_ms=GATE_MAX_MS, test=T, until_exit=True)
+                    rules=("external_fault",), deadline_ms=GATE_MAX_MS + TO_POLICY_CALL_MS, test=T, until_exit=True)
     finally:
         run.finish()
     _assert_rows(run, [run.evaluate(w) for w in run.windows])
@@ -439,7 +443,7 @@ def test_policy_raising_other_errors_faults(bench, tmp_path, how):
         t = run.monitor.steps[-1][0]
     try:
         run.observe(f"policy raises ({how})", t, 5.0, expected="FAULT (external_fault: perception)",
-                    rules=("external_fault",), deadline_ms=GATE_MAX_MS, test=T)
+                    rules=("external_fault",), deadline_ms=GATE_MAX_MS + TO_POLICY_CALL_MS, test=T)
     finally:
         run.abort()
     _assert_rows(run, [run.evaluate(w) for w in run.windows])
