@@ -143,12 +143,18 @@ class Bench:
         return Run(self, name, direct, horizon, policy, fault_policy, run_root, tables or {})
 
     def close(self) -> None:
-        self._watch.close()
-        self.proxy.close()
-        self.twin.stop()
-        self.hub.close()
-        if self._sched is not None:
-            os.sched_setscheduler(0, *self._sched)
+        """Close every part, each even if one before it failed (a twin left running would load
+        every later test)."""
+        try:
+            self._watch.close()
+            self.proxy.close()
+        finally:
+            try:
+                self.twin.stop()
+            finally:
+                self.hub.close()
+                if self._sched is not None:
+                    os.sched_setscheduler(0, *self._sched)
 
 
 class Run:

@@ -171,6 +171,21 @@ class _Route:
     last_forward_ns: int | None = None
 
 
+def _undeclare_when_free(publisher: zenoh.Publisher, timeout_s: float = 2.0) -> None:
+    """Undeclare ``publisher``; a subscriber callback that began before its subscriber was
+    undeclared may still be in ``put`` on a Zenoh thread, and zenoh-python then refuses with
+    "Already borrowed": wait for it to finish."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        try:
+            publisher.undeclare()
+            return
+        except RuntimeError as exc:
+            if "Already borrowed" not in str(exc) or time.monotonic() > deadline:
+                raise
+            time.sleep(0.01)
+
+
 class ChaosProxy:
     """Forwards ``driver_ns`` ↔ ``runtime_ns`` on ``session`` and applies injected faults.
 
@@ -231,7 +246,7 @@ class ChaosProxy:
         for t in tokens:
             t.undeclare()
         for r in self._routes.values():
-            r.publisher.undeclare()
+            _undeclare_when_free(r.publisher)
 
     def __enter__(self) -> "ChaosProxy":
         return self.start()
