@@ -43,6 +43,7 @@ from oralscan.runtime.workspace import clamp_to_workspace
 from oralscan.sim_twin.coverage import CoverageConfig
 from oralscan.sim_twin.curriculum import Curriculum, CurriculumConfig
 from oralscan.sim_twin.jaws import HELD_OUT_SEEDS, TRAIN_SEEDS, generate_jaw
+from oralscan.sim_twin.pose_errors import PerturbedScanSession, PoseErrorRandomization, sample_pose_errors
 from oralscan.sim_twin.reward import TERMS, RewardConfig, RewardFunction, snapshot
 from oralscan.sim_twin.rollout import LockstepRollout, RolloutConfig
 
@@ -70,6 +71,10 @@ class EnvConfig:
     memory_encoding: str = param("tristate", choices=("tristate", "binary"),
                                  doc="memory input: 3-channel tri-state or 1-channel binary occupancy (ablation)")
     jaw_cache: int = param(8, lo=1, hi=1000, doc="jaws kept built per environment (each ≈ 0.6 s to build)")
+    pose_errors: PoseErrorRandomization = param(
+        default_factory=PoseErrorRandomization,
+        doc="per-episode pose errors (hand-eye, joint bias, stamp offset, drift, jitter) the memory "
+            "integrates frames with, so the policy sees realistic memories; off by default")
 
     def __post_init__(self) -> None:
         if not self.jaw_seeds:
@@ -134,6 +139,7 @@ class ScanEnv:
         self._scale = np.asarray(OBS_SPEC.action_scale, dtype=np.float64)
         self.episodes = 0
         self.ro: LockstepRollout | None = None
+        self.pose_errors = None                   # PoseErrorConfig of this episode (None: none)
 
     # ---------------------------------------------------------------- jaws
     def _rollout(self, seed: int) -> LockstepRollout:
@@ -161,7 +167,13 @@ class ScanEnv:
             raise ConfigError(f"jaw seed {seed} is not one of this env's training jaws")
         self.ro = ro = self._rollout(seed)
         rc = self.cfg.rollout
-        self.session = ScanSession(_ZeroPolicy(), ro.kinematics, rc.session, ro.T_world_base)
+        if self.cfg.pose_errors.enabled:  # frames integrated at the pose a real runtime would believe
+            self.pose_errors = sample_pose_errors(self.cfg.pose_errors, self.rng)
+            self.session = PerturbedScanSession(_ZeroPolicy(), ro.kinematics, rc.session, ro.T_world_base,
+                                                errors=self.pose_errors, seed=int(self.rng.integers(2**31)))
+        else:
+            self.pose_errors = None
+            self.session = ScanSession(_ZeroPolicy(), ro.kinematics, rc.session, ro.T_world_base)
         self.gate = DecisionGate(rc.gate)
         self.history = JointStateHistory(JointHistoryConfig(max_gap=max(0.05, 2.0 * rc.tick)))
         self.noise = np.random.default_rng(int(self.rng.integers(2**31)) if noise_seed is None else int(noise_seed))
@@ -171,7 +183,9 @@ class ScanEnv:
         ro.arm.reset(ro.q_start)
         self.session.reset(rc.workspace, self._feed_tracker)
         self.t_ns = 0
-        self.history.push(0, ro.arm.q, ro.arm.dq)
+        lead = 0 if self.pose_errors is None else int(np.ceil(-self.pose_errors.stamp_offset / rc.tick))
+        for k in range(-lead, 1):  # the arm at rest before the start: a negative stamp offset is bracketed
+            self.history.push(k * rc.tick_ns, ro.arm.q, ro.arm.dq)
         self.reward.reset(ro.reference.num_teeth)
         self.latched_at: int | None = None
         self.ep_return = 0.0

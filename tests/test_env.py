@@ -105,3 +105,26 @@ def test_vec_env_batches_resets_and_logs():
     assert len(vec.finished) == 2 and vec.env_steps == 4
     assert all(e.session.steps == 1 for e in vec.envs)   # reset: the new episode's first decision
     assert float(obs["memory"].sum()) > 0                 # its first frame is in the memory
+
+
+def test_pose_error_randomisation_perturbs_the_memory_not_the_motion():
+    """With ``pose_errors.enabled`` each episode draws errors, and frames are integrated at the
+    pose a real runtime would believe: same jaw, noise and actions, a different memory, the
+    same TCP path (control stays on the true model). Off by default."""
+    from oralscan.sim_twin.pose_errors import PoseErrorRandomization
+
+    assert ScanEnv(env_cfg()).cfg.pose_errors.enabled is False
+    runs = {}
+    for enabled in (False, True):
+        env = ScanEnv(env_cfg(horizon=4, pose_errors=PoseErrorRandomization(enabled=enabled)), seed=3)
+        memory, _ = env.reset(jaw_seed=0, noise_seed=7)
+        tcp = [env.record.T_world_tcp[:3, 3].copy()]
+        for _ in range(3):
+            memory = env.step(ACTION).memory
+            tcp.append(env.record.T_world_tcp[:3, 3].copy())
+        runs[enabled] = (env.pose_errors, memory, np.array(tcp))
+    assert runs[False][0] is None
+    errors = runs[True][0]
+    assert errors is not None and not errors.is_zero and errors.stamp_offset <= 0.0
+    np.testing.assert_allclose(runs[True][2], runs[False][2], atol=1e-12)  # the same motion
+    assert not np.array_equal(runs[True][1], runs[False][1])               # a different memory
