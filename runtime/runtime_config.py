@@ -95,7 +95,8 @@ class PerceptionConfig:
             "before the holder is asked to drop it; shorter lets the control tick in sooner")
     joint_wait_s: float = param(
         0.03, lo=0.0, hi=0.5, unit="s",
-        doc="how long a frame waits for the joint state that brackets its capture stamp")
+        doc="how long a frame waits for the joint state that brackets its capture stamp (plus "
+            "the pose corrector's stamp-offset estimate when frames are stamped early)")
     step_timeout_s: float = param(1.0, lo=0.05, hi=30.0, unit="s",
                                   doc="a perception-policy step running longer than this is a fault")
 

@@ -872,8 +872,12 @@ class RuntimeService:
         except ProtocolError:
             self._rejected += 1
             return
-        # wait briefly for the joint state that brackets the frame's capture stamp
-        deadline = time.monotonic() + self.cfg.perception.joint_wait_s
+        # wait briefly for the joint state that brackets the frame's capture stamp — plus the
+        # pose corrector's stamp-offset estimate when frames are stamped early (δ̂ > 0): the
+        # session looks the seed up at stamp + δ̂, and falls back to the stamp if that is not in
+        c = self.session.corrector
+        lead = max(0, c.stamp_shift_ns) if c is not None else 0
+        deadline = time.monotonic() + self.cfg.perception.joint_wait_s + lead * 1e-9
         while True:
             now = time.time_ns()  # the decision time: the history holds what arrived by now
             self._drain_joint_ring(now)
@@ -881,7 +885,7 @@ class RuntimeService:
                 newest = self.history.latest()
             except StampError:
                 newest = None
-            if (newest is not None and newest.stamp_ns >= stamp) or time.monotonic() > deadline:
+            if (newest is not None and newest.stamp_ns >= stamp + lead) or time.monotonic() > deadline:
                 break
             time.sleep(0.002)
         if newest is None:

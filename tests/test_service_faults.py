@@ -521,8 +521,8 @@ def test_malformed_and_oversized_inputs_leave_the_recording_readable(rig):
     messages = list(read_messages(path))               # every message decodes
     notes = [json.loads(m.msg.data) for m in messages
              if m.topic == Keys.topic(KEYS.rejected_input) and m.log_time_ns >= mark[0]]
-    assert [(n["key"], n["bytes"]) for n in notes] == [
-        (KEYS.estop, len(oversized)), (KEYS.estop, 3), (KEYS.tooth_coverage, 4)], notes
+    assert sorted((n["key"], n["bytes"]) for n in notes) == sorted([  # three keys: any order
+        (KEYS.estop, len(oversized)), (KEYS.estop, 3), (KEYS.tooth_coverage, 4)]), notes
     assert all(n["reason"] for n in notes)
 
 
