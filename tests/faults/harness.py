@@ -370,6 +370,11 @@ class Monitor:
         with self._lock:
             return self.states[-1][1] if self.states else None
 
+    def last_seen(self, state: str) -> int | None:
+        """Receive time (ns) of the newest status that showed ``state``, or None."""
+        with self._lock:
+            return next((t for t, s, _ in reversed(self.states) if s == state), None)
+
     def events_since(self, since_ns: int, rules: tuple[str, ...] | None = None) -> list[Event]:
         with self._lock:
             return [e for e in self.events if e.stamp_ns >= since_ns and (rules is None or e.rule in rules)]

@@ -32,7 +32,7 @@ from oralscan.drivers.protocol import Keys
 
 from chaos import AllNanDepth, Delay, Drop, DropEvery, Duplicate, Freeze, Garbage, Reorder, Stall
 from fault_policies import constant_action_onnx, runtime_error_onnx
-from harness import RUNTIME_NS, TWIN_NS
+from harness import RUNTIME_NS, TWIN_NS, wait_until
 
 pytestmark = pytest.mark.timeout(300)
 
@@ -45,10 +45,13 @@ FR3_STALENESS = {"safety.staleness": {"joint_state_hold_s": STALE_HOLD_MS / 1e3,
                                       "joint_state_fault_s": STALE_FAULT_MS / 1e3}}
 STEP_TIMEOUT_MS = 1000.0                                             # [perception].step_timeout_s
 GATE_MAX_MS = 500.0                                                  # DecisionGate: 0.5 s at most
-# The raising tests count from the previous step's frame stamp: the failing step's frame comes
-# at most GATE_MAX_MS later, and its memory update and observation run before the policy call
-# raises; 100 ms is twice the 50 ms perception budget, for this loaded 2-core host.
-TO_POLICY_CALL_MS = 100.0
+# The policy-fault tests count from the previous decision (its PolicyStep's arrival): the gate
+# opens for the failing step's frame at most GATE_MAX_MS later, and that frame's joint-state
+# wait, memory update and observation run before the policy is called (the hang's step timer
+# starts before the memory update); 100 ms is twice the 50 ms perception budget, for this loaded
+# 2-core host.
+FRAME_TO_POLICY_MS = 100.0
+STATUS_PERIOD_MS = 100.0                                             # [recording].status_rate_hz 10
 
 
 
@@ -139,7 +142,8 @@ def test_hanging_policy_stalls_the_worker_and_faults(bench):
     try:
         t = run.monitor.steps[-1][0]
         run.observe("policy hangs (worker thread stalled)", t, 30.0, expected="FAULT (external_fault: perception_stalled)",
-                    rules=("external_fault",), deadline_ms=STEP_TIMEOUT_MS + GATE_MAX_MS, test=T, until_exit=True)
+                    rules=("external_fault",), deadline_ms=STEP_TIMEOUT_MS + GATE_MAX_MS + FRAME_TO_POLICY_MS,
+                    test=T, until_exit=True)
     finally:
         run.finish()
     rows = [run.evaluate(w) for w in run.windows]
@@ -424,7 +428,7 @@ def test_policy_raising_runtime_error_faults(bench):
     try:
         t = run.monitor.steps[-1][0]
         run.observe("policy raises RuntimeError", t, 30.0, expected="FAULT (external_fault: perception)",
-                    rules=("external_fault",), deadline_ms=GATE_MAX_MS + TO_POLICY_CALL_MS, test=T, until_exit=True)
+                    rules=("external_fault",), deadline_ms=GATE_MAX_MS + FRAME_TO_POLICY_MS, test=T, until_exit=True)
     finally:
         run.finish()
     _assert_rows(run, [run.evaluate(w) for w in run.windows])
@@ -434,16 +438,20 @@ def test_policy_raising_runtime_error_faults(bench):
 @pytest.mark.parametrize("how", ["onnxruntime_error", "type_error"])
 def test_policy_raising_other_errors_faults(bench, tmp_path, how):
     T = _node(f"test_policy_raising_other_errors_faults[{how}]")
-    if how == "onnxruntime_error":
+    if how == "onnxruntime_error":  # fails at the first decision, which may come before a
+        # 10 Hz status shows "scanning": count from the last status that still said "approach"
         run = bench.run("policy_ort_error", policy=runtime_error_onnx(tmp_path / "err.onnx"))
-        assert run.wait_state("scanning", 90), run.rt.log_text()[-800:]
-        t = time.time_ns()
+        assert wait_until(lambda: run.monitor.state in ("scanning", "fault") or run.rt.proc.poll() is not None,
+                          90), run.rt.log_text()[-800:]
+        t = run.monitor.last_seen("approach")
+        assert t is not None, run.monitor.states[-5:]
     else:
         run = bench.scanning_run("policy_type_error", fault_policy="raise_type:3", steps=3)
         t = run.monitor.steps[-1][0]
+    slack = STATUS_PERIOD_MS if how == "onnxruntime_error" else 0.0
     try:
         run.observe(f"policy raises ({how})", t, 5.0, expected="FAULT (external_fault: perception)",
-                    rules=("external_fault",), deadline_ms=GATE_MAX_MS + TO_POLICY_CALL_MS, test=T)
+                    rules=("external_fault",), deadline_ms=GATE_MAX_MS + FRAME_TO_POLICY_MS + slack, test=T)
     finally:
         run.abort()
     _assert_rows(run, [run.evaluate(w) for w in run.windows])
