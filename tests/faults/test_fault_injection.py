@@ -257,11 +257,21 @@ def test_network_partition_faults(bench):
 
 @pytest.mark.slow
 def test_joint_states_delayed_constantly_are_tolerated(bench):
+    """A constant 20 ms joint-state delay under the FR3's 30 ms hold; then, in a scan with the
+    twin's joint-state limits (nothing here concerns joint-state age, and a loaded host trips
+    the FR3's 100 ms by itself), late depth frames and oversized payloads."""
     T = _node("test_joint_states_delayed_constantly_are_tolerated")
+    rows = []
     run = bench.scanning_run("delay", tables=FR3_STALENESS)
     try:
         run.inject("joint states delayed 20 ms (constant, 2 s)", Delay(0.02), ("joint_states",), 2.0,
                    expected="PASS", test=T)
+    finally:
+        run.abort()
+    rows += [run.evaluate(w) for w in run.windows]
+    _assert_rows(run, rows)
+    run = bench.scanning_run("late_depth")
+    try:
         run.inject("depth frames late by 300 ms (2 s)", Delay(0.3), ("depth", "camera_info"), 2.0,
                    expected="PASS (frames dropped or used at their capture pose)", test=T)
         t0 = _garbage_burst(run, 0.3, size=1)
