@@ -7,6 +7,8 @@ Usage::
     .venv/bin/python benchmarks/bench_registration.py --baseline /tmp/reg_old.py   # + before/after
     .venv/bin/python benchmarks/bench_registration.py --table --jaws 10 --jobs 1 \\
         --out /tmp/reg_table                                          # the results table (defaults)
+    .venv/bin/python benchmarks/bench_registration.py --table --jaws 2 \
+        --conditions "joint bias,drift"                               # some rows (perfect always)
 
 Every episode is a lockstep rollout (:class:`~oralscan.sim_twin.pose_errors.PerturbedRollout`)
 of the fixed scripted dense sweep on a held-out jaw (generator seeds 10000…), scanner-noise and
@@ -34,6 +36,7 @@ import multiprocessing as mp
 import sys
 import threading
 import time
+from collections import Counter
 from pathlib import Path
 
 import numpy as np
@@ -54,6 +57,7 @@ ERRORS: dict[str, PoseErrorConfig] = {
     "hand-eye 0.71 mm, 0.54°": PoseErrorConfig(handeye_translation=(0.0005, -0.0003, 0.0004),
                                                handeye_rotation=(0.005, -0.0035, 0.007)),
     "joint bias ±1 mrad": PoseErrorConfig(joint_bias=(0.001, -0.001, 0.001, 0.001, -0.001, 0.001, -0.001)),
+    "joint bias ±1 mrad, joints 2–7": PoseErrorConfig(joint_bias=(0.0, -0.001, 0.001, 0.001, -0.001, 0.001, -0.001)),
     "stamp offset −20 ms": PoseErrorConfig(stamp_offset=-0.02),
     "drift 0.12 mm/s, 0.58 mrad/s": PoseErrorConfig(drift_translation_rate=(1e-4, -5e-5, 5e-5),
                                                     drift_rotation_rate=(5e-4, 0.0, -3e-4)),
@@ -65,7 +69,9 @@ ERRORS: dict[str, PoseErrorConfig] = {
                                         drift_rotation_rate=(5e-4, 0.0, -3e-4),
                                         jitter_translation_sd=1e-4, jitter_rotation_sd=1e-3),
 }
-"""The injected errors of the table (each a typical post-calibration magnitude)."""
+"""The injected errors of the table (each a typical post-calibration magnitude). "joints 2–7" is
+the joint bias without its joint-1 part, which no scan can observe (a rigid turn about the base
+axis): it shows how much of the observable part the scan-end joint-bias anchor removes."""
 
 _ROLLOUT: dict[int, PerturbedRollout] = {}
 
@@ -102,7 +108,12 @@ def run_condition(task: tuple[int, str, bool, dict]) -> dict:
                 accepted=corrector.accepted if corrector else 0, updates=corrector.updates if corrector else 0,
                 anchor=None if ep.anchor is None else dict(
                     residual=ep.anchor.residual, n_frames=ep.anchor.n_frames, z_sd=list(ep.anchor.z_sd),
-                    translation=float(np.linalg.norm(ep.anchor.T_world_model[:3, 3]))),
+                    translation=float(np.linalg.norm(ep.anchor.T_world_model[:3, 3])), model=ep.anchor.model,
+                    constant_residual=ep.anchor.constant_residual, elapsed_s=ep.anchor.elapsed_s,
+                    joint_bias=None if ep.anchor.joint_bias is None else ep.anchor.joint_bias.tolist(),
+                    joint_bias_sd=None if ep.anchor.joint_bias_sd is None else ep.anchor.joint_bias_sd.tolist()),
+                anchor_fit=None if corrector is None or corrector.anchor_fit is None else {
+                    k: (v.tolist() if isinstance(v, np.ndarray) else v) for k, v in corrector.anchor_fit.items()},
                 stamp_offset=corrector.stamp_offset if corrector else 0.0,
                 stamp_established=bool(corrector.stamp_established) if corrector else False,
                 skipped=int(sum(not r.integrate for r in ep.log.reports)) if corrector else 0,
@@ -148,6 +159,21 @@ def table(rows: list[dict]) -> str:
                 deg = _mean(raw, key) - base
                 fr.append(f"{100 * (_mean(raw, key) - _mean(cor, key)) / deg:.0f} %" if abs(deg) > 1e-7 else "n/a (no degradation)")
             row(name, "corrected", cor, " / ".join(fr))
+    return "\n".join(lines)
+
+
+def anchors(rows: list[dict]) -> str:
+    """Per corrected condition: which scan-end anchor model was applied on how many jaws, and
+    the scan-end solve's wall time (median, max over the jaws)."""
+    lines = []
+    for name in ["perfect"] + list(ERRORS):
+        rs = [r for r in rows if r["error"] == name and r["corrected"]]
+        if not rs:
+            continue
+        models = Counter("none" if r["anchor"] is None else r["anchor"]["model"] for r in rs)
+        t = [r["anchor"]["elapsed_s"] for r in rs if r["anchor"] is not None]
+        lines.append(f"{name}: anchor " + ", ".join(f"{k} {v}/{len(rs)}" for k, v in sorted(models.items()))
+                     + (f"; solve median {np.median(t) * 1e3:.1f} ms, max {max(t) * 1e3:.1f} ms" if t else ""))
     return "\n".join(lines)
 
 
@@ -210,9 +236,9 @@ def replay(seed: int, baseline: Path, reps: int) -> str:
     inputs: list[tuple[np.ndarray, np.ndarray, int]] = []
 
     class Recording(PoseCorrector):
-        def correct(self, points_scanner, T_world_camera_kin, model_cloud):
+        def correct(self, points_scanner, T_world_camera_kin, model_cloud, *args, **kwargs):
             inputs.append((np.array(points_scanner), np.array(T_world_camera_kin), len(model_cloud)))
-            return super().correct(points_scanner, T_world_camera_kin, model_cloud)
+            return super().correct(points_scanner, T_world_camera_kin, model_cloud, *args, **kwargs)
 
     ep = ro.run_perturbed(policy, ERRORS["all of the above"], Recording(RegistrationConfig(enabled=True)), seed=0)
     model = np.asarray(ep.result.reconstruction, dtype=np.float64)
@@ -248,6 +274,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--jobs", type=int, default=1, help="worker processes")
     ap.add_argument("--reg", default="{}", help="RegistrationConfig overrides as JSON")
     ap.add_argument("--out", type=Path, default=None, help="folder for rows.json and table.md")
+    ap.add_argument("--conditions", default=None,
+                    help="with --table: comma-separated error names to run (substrings of the table's names, "
+                         "'perfect' included); default all")
     ap.add_argument("--baseline", type=Path, default=None,
                     help="another registration.py to compare the cost with (replayed inputs, interleaved)")
     ap.add_argument("--replay", type=int, default=3, help="replays of the recorded inputs for --baseline")
@@ -256,6 +285,9 @@ def main(argv: list[str] | None = None) -> int:
     seeds = HELD_OUT_SEEDS[:a.jaws]
     if a.table:
         conds = [("perfect", False), ("perfect", True)] + [(n, c) for n in ERRORS for c in (False, True)]
+        if a.conditions is not None:
+            want = [w.strip() for w in a.conditions.split(",") if w.strip()]
+            conds = [(n, c) for n, c in conds if n == "perfect" or any(w in n for w in want)]
     else:
         conds = [("all of the above", True)]
     tasks = [(s, n, c, overrides) for s in seeds for n, c in conds]
@@ -270,7 +302,7 @@ def main(argv: list[str] | None = None) -> int:
         if a.baseline is not None:
             print(replay(seeds[0], a.baseline, a.replay))
     if a.table:
-        md = table(rows)
+        md = table(rows) + "\n\n" + anchors(rows)
         print(md)
         if a.out is not None:
             a.out.mkdir(parents=True, exist_ok=True)

@@ -53,7 +53,10 @@ the kinematic pose:
    registered poses give the model's placement in world by a regularised AX = YB solve (a
    prior keeps the camera-side residual small where the rotations cannot separate it from the
    placement; its conditioning is reported), used only when constant offsets explain the poses
-   (``anchor_max_residual``); ``ScanSession.reconstruction`` applies it.
+   (``anchor_max_residual``); with the runtime's FK and the frames' measured joints a
+   joint-encoder bias is fitted too (``anchor_joint_bias``: ``K_i · FK(q_i)⁻¹ FK(q_i − b) · Z =
+   P · M_i``, joints 2–6), used when it explains the poses clearly better than constant offsets
+   and than a linear drift; ``ScanSession.reconstruction`` applies the chosen estimate.
 
 Disabled (``enabled = false``, the default) :meth:`PoseCorrector.correct` returns the kinematic
 pose unchanged and costs nothing, so a runtime without the switch behaves exactly as before.
@@ -86,7 +89,7 @@ SeedPath = Callable[[np.ndarray], np.ndarray]
 """The kinematic path around a frame: offsets (k,) int ns from its stamp → poses (k, 4, 4)."""
 
 __all__ = ["RegistrationConfig", "RegistrationReport", "PoseCorrector", "AnchorEstimate", "depth_points",
-           "REJECT_REASONS", "INCONSISTENT", "SeedPath"]
+           "REJECT_REASONS", "INCONSISTENT", "SeedPath", "ScannerFK"]
 
 REJECT_REASONS = ("no_model", "few_points", "no_overlap", "low_fitness", "high_rmse", "degenerate",
                   "step_too_large", "correction_too_large")
@@ -184,6 +187,24 @@ class RegistrationConfig:
     anchor_max_residual: float = param(0.0001, lo=0.0, hi=0.01, unit="m",
                                        doc="re-anchor only when constant (hand-eye, anchor) offsets explain the "
                                            "registered poses to this RMS field-of-view displacement")
+    anchor_joint_bias: bool = param(True, doc="scan-end anchor: also fit a constant joint-encoder bias b "
+                                              "(P·M_i = FK(q_i − b)·Z over the accepted frames' joints) and use it "
+                                              "when it explains the poses clearly better than constant offsets")
+    anchor_prior_joint: float = param(0.002, lo=1e-6, hi=0.1, unit="rad",
+                                      doc="joint-bias solve: prior sd of each joint's bias")
+    anchor_joint_max_ratio: float = param(0.6, lo=0.0, hi=1.0,
+                                          doc="joint-bias solve: used only when its RMS residual is at most this "
+                                              "fraction of the constant-offset model's")
+    anchor_joint_vs_drift: float = param(0.8, lo=0.0, hi=1.0,
+                                         doc="joint-bias solve: used only when its RMS residual is at most this "
+                                             "fraction of a constant-plus-linear-drift model's (drift, not a bias, "
+                                             "when time explains the poses as well as the joints do)")
+    anchor_joint_max_residual: float = param(0.0002, lo=0.0, hi=0.01, unit="m",
+                                             doc="joint-bias solve: used only when its RMS field-of-view residual "
+                                                 "is at most this (the relative tests above do most of the gating)")
+    anchor_joint_min_snr: float = param(5.0, lo=0.0, hi=1000.0,
+                                        doc="joint-bias solve: used only when the estimated bias is this many "
+                                            "posterior sds from zero (Mahalanobis distance)")
     depth_min: float = param(DEPTH_MIN, lo=0.0, hi=0.1, unit="m", doc="nearest depth used for registration")
     depth_max: float = param(DEPTH_MAX, lo=0.0, hi=0.1, unit="m", doc="farthest depth used for registration")
 
@@ -243,12 +264,22 @@ class AnchorEstimate:
     Attributes:
         T_world_model: (4, 4) maps model points into world (apply it to the accumulated cloud).
         T_camera_correction: (4, 4) the constant camera-side residual ``Z``:
-            ``T_world_camera_true ≈ T_world_camera_kin · Z``.
+            ``T_world_camera_true ≈ T_world_camera_kin · Z`` (joint model:
+            ``T_world_camera_kin · FK(q)⁻¹ FK(q − joint_bias) · Z``).
         residual: m, RMS field-of-view displacement of ``K_i · Z`` vs ``P · M_i``.
         n_frames: accepted frames the solve used.
         z_sd: (translation m, rotation rad) the posterior sd of ``Z``'s worst-determined
             translation and rotation directions (the solve's conditioning: near the prior sds
             where the poses cannot separate ``Z`` from ``P``).
+        model: "constant" (``K_i · Z = P · M_i``) or "joint" (a joint-encoder bias too:
+            ``K_i · FK(q_i)⁻¹ FK(q_i − b) · Z = P · M_i``).
+        joint_bias: (7,) rad the estimated bias ``b`` (measured − true joints) of the joint
+            model, whichever model was chosen (None when it was not solved: no joints or FK).
+        joint_bias_sd: (7,) rad posterior sd of each joint's bias (near the prior sd for joints
+            whose bias the scan cannot tell from ``P`` or ``Z``, e.g. the first and last joint).
+        constant_residual: m, the constant model's RMS residual (the joint model is chosen only
+            when its own ``residual`` is well below this).
+        elapsed_s: wall time of the scan-end solve.
     """
 
     T_world_model: np.ndarray
@@ -256,6 +287,11 @@ class AnchorEstimate:
     residual: float
     n_frames: int
     z_sd: tuple[float, float] = (math.nan, math.nan)
+    model: str = "constant"
+    joint_bias: np.ndarray | None = None
+    joint_bias_sd: np.ndarray | None = None
+    constant_residual: float = math.nan
+    elapsed_s: float = 0.0
 
 
 _FOV_CENTRE = np.array([0.0, 0.0, 0.0115])
@@ -346,6 +382,137 @@ def _solve_anchor(K: np.ndarray, M: np.ndarray, cfg: RegistrationConfig,
     cov = np.linalg.inv(S)
     sd = (float(np.sqrt(np.linalg.eigvalsh(cov[3:, 3:])[-1])), float(np.sqrt(np.linalg.eigvalsh(cov[:3, :3])[-1])))
     return P, Z, residual, sd
+
+
+ScannerFK = Callable[[np.ndarray], np.ndarray]
+"""FK the runtime believes: joints (7,) rad → T_world_scanner (4, 4)."""
+
+
+_BIAS_JOINTS = np.arange(1, 6)
+"""Joints (0-based) whose bias the joint model fits. The first joint's bias turns the whole
+arm about the base axis, exactly a change of ``P``; the last joint's turns the scanner about the
+flange axis, exactly a constant ``Z``: neither can be told apart, so both are left at 0 (their
+effect goes into ``P`` / ``Z``)."""
+
+
+@dataclass(frozen=True)
+class JointAnchorFit:
+    """Result of :func:`_solve_joint_anchor` (all at the last Gauss–Newton iterate).
+
+    Attributes:
+        T_world_model: (4, 4) ``P``; T_camera_correction: (4, 4) ``Z``.
+        joint_bias: (7,) rad ``b`` (0 for joints not fitted); joint_bias_sd: (7,) rad its
+            posterior sd (0 where not fitted).
+        snr: Mahalanobis distance of the fitted ``b`` from 0 under its posterior (0 without joints).
+        drift: (6,) (rad/s, m/s) the drift rates (zeros when not fitted).
+        residual: m, RMS field-of-view residual; z_sd: (m, rad) Z's worst-determined sds.
+    """
+
+    T_world_model: np.ndarray
+    T_camera_correction: np.ndarray
+    joint_bias: np.ndarray
+    joint_bias_sd: np.ndarray
+    snr: float
+    drift: np.ndarray
+    residual: float
+    z_sd: tuple[float, float]
+
+
+def _solve_joint_anchor(K: np.ndarray, M: np.ndarray, q: np.ndarray | None, fk: ScannerFK | None,
+                        cfg: RegistrationConfig, tau: np.ndarray | None = None,
+                        iterations: int = 4, h: float = 1e-6) -> JointAnchorFit:
+    """Regularised anchor with a joint-encoder bias and/or a linear drift:
+    ``K_i · D_i(b) · Z · x ≈ P · M_i · x + τ_i (ω × R_i x + v)`` over the field-of-view probes x.
+
+    ``D_i(b) = FK(q_i)⁻¹ · FK(q_i − b)``: a constant encoder bias ``b`` (measured = true + b)
+    moves the kinematic pose by a configuration-dependent amount that a constant ``Z`` / ``P``
+    cannot absorb; only joints :data:`_BIAS_JOINTS` are fitted. The drift term (``tau`` given:
+    τ_i s since the first frame, ``R_i`` the kinematic rotation) is a rotation ``ω`` about the
+    scanner's centre in world axes and a translation ``v``, growing linearly (the competing
+    explanation of a configuration-dependent error: both grow along the scan). Gauss–Newton from
+    ``b = 0, Z = P = I`` over ``b`` (prior sd ``anchor_prior_joint``), ``Z ← Z · Exp(ζ)`` (prior as
+    :func:`_solve_anchor`), ``P ← Exp(π) · P`` (free) and the drift (free);
+    forward-difference Jacobian in ``b`` (step ``h`` rad).
+
+    Args:
+        K: (n, 4, 4) kinematic poses; M: (n, 4, 4) registered (model-frame) poses;
+        q: (n, 7) rad the measured joints ``K`` was computed from and fk the runtime's scanner
+            FK, or both None (no bias); tau: (n,) s frame times, or None (no drift).
+    """
+    x = _FOV_PROBE
+    n, m = len(K), len(x)
+    nb = 0 if q is None else len(_BIAS_JOINTS)
+    nd = 0 if tau is None else 6
+    KF = None if q is None else np.einsum("nij,njk->nik", K, np.array([invert_pose(fk(qi)) for qi in q]))
+    b, P, Z = np.zeros(7), np.eye(4), np.eye(4)
+    drift = np.zeros(6)
+    zeta_total = np.zeros(6)
+    prior = np.concatenate([np.full(nb, 1.0 / cfg.anchor_prior_joint ** 2),
+                            np.full(3, 1.0 / cfg.anchor_prior_rotation ** 2),
+                            np.full(3, 1.0 / cfg.anchor_prior_translation ** 2)])
+    w = 1.0 / cfg.anchor_noise ** 2
+    xh = np.concatenate([x, np.ones((m, 1))], axis=1)                            # (m, 4)
+    Rx = np.einsum("nij,mj->nmi", K[:, :3, :3], x)                               # (n, m, 3) probes about the centre
+
+    def camera_poses(bias: np.ndarray) -> np.ndarray:
+        if KF is None:
+            return K
+        return np.einsum("nij,njk->nik", KF, np.array([fk(qi - bias) for qi in q]))   # K_i D_i(b)
+
+    for it in range(iterations + 1):
+        A = camera_poses(b)
+        AZ = np.einsum("nij,jk->nik", A, Z)
+        a = np.einsum("nij,mj->nmi", AZ[:, :3, :3], x) + AZ[:, None, :3, 3]              # (n, m, 3)
+        c = np.einsum("ij,nmj->nmi", P[:3, :3], np.einsum("nij,mj->nmi", M[:, :3, :3], x) + M[:, None, :3, 3]) \
+            + P[:3, 3]
+        r = a - c
+        if nd:
+            r = r - tau[:, None, None] * (np.cross(drift[:3], Rx) + drift[3:])
+        r = r.reshape(-1, 3)
+        if it == iterations:
+            break
+        centre = c.reshape(-1, 3).mean(axis=0)
+        blocks = []
+        if nb:
+            Jb = np.empty((n, m, 3, nb))
+            Zx = xh @ Z.T                                                              # (m, 4)
+            for k, j in enumerate(_BIAS_JOINTS):
+                e = np.zeros(7)
+                e[j] = h
+                Jb[:, :, :, k] = (np.einsum("nij,mj->nmi", camera_poses(b + e)[:, :3, :], Zx) - a) / h
+            blocks.append(Jb.reshape(-1, 3, nb))
+        blocks.append(np.concatenate([np.einsum("nij,mjk->nmik", AZ[:, :3, :3], -_skew(x)).reshape(-1, 3, 3),
+                                      np.repeat(AZ[:, :3, :3], m, axis=0)], axis=2))     # Z: (n m, 3, 6)
+        blocks.append(np.concatenate([_skew(c.reshape(-1, 3) - centre),
+                                      -np.broadcast_to(np.eye(3), (n * m, 3, 3))], axis=2))  # P
+        if nd:
+            t3 = np.repeat(tau, m)[:, None, None]
+            blocks.append(np.concatenate([t3 * _skew(Rx.reshape(-1, 3)), -t3 * np.eye(3)], axis=2))
+        J = np.concatenate(blocks, axis=2).reshape(len(r) * 3, -1)
+        H = w * J.T @ J
+        g = w * J.T @ r.reshape(-1)
+        k = nb + 6
+        H[:k, :k] += np.diag(prior)
+        g[:k] += prior * np.concatenate([b[_BIAS_JOINTS] if nb else np.zeros(0), zeta_total])
+        step = -np.linalg.solve(H, g)
+        if nb:
+            b[_BIAS_JOINTS] += step[:nb]
+        zeta, pi = step[nb:nb + 6], step[nb + 6:nb + 12]
+        drift += step[nb + 12:] if nd else 0.0
+        zeta_total += zeta
+        Z = Z @ make_pose(so3_exp(zeta[:3]), zeta[3:])
+        P = make_pose(so3_exp(pi[:3]), pi[3:] + centre - so3_exp(pi[:3]) @ centre) @ P
+    residual = float(np.sqrt(np.mean(np.einsum("ij,ij->i", r, r))))
+    cov = np.linalg.inv(H)
+    sd_b, snr = np.zeros(7), 0.0
+    if nb:
+        cov_b = cov[:nb, :nb]
+        sd_b[_BIAS_JOINTS] = np.sqrt(np.diag(cov_b))
+        bb = b[_BIAS_JOINTS]
+        snr = float(np.sqrt(max(0.0, bb @ np.linalg.solve(cov_b, bb))))
+    z_sd = (float(np.sqrt(np.linalg.eigvalsh(cov[nb + 3:nb + 6, nb + 3:nb + 6])[-1])),
+            float(np.sqrt(np.linalg.eigvalsh(cov[nb:nb + 3, nb:nb + 3])[-1])))
+    return JointAnchorFit(P, Z, b, sd_b, snr, drift, residual, z_sd)
 
 
 def _se3_log(T: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -498,6 +665,11 @@ class PoseCorrector:
         self.pairs: list[tuple[np.ndarray, np.ndarray]] = []
         """(T_world_camera_kin, T_model_camera ICP result), both (4, 4), of every accepted frame:
         the data of :meth:`anchor`."""
+        self.pair_joints: list[np.ndarray | None] = []
+        """(7,) rad the measured joints each pose of :attr:`pairs` was computed from (None when
+        :meth:`correct` was not given them): the data of the joint-bias anchor."""
+        self.pair_stamps: list[int | None] = []
+        """int ns the frame stamp of each pose of :attr:`pairs` (None when not given)."""
         self.rejected.clear()
         self._skips = 0
         self._motion_skips = 0
@@ -505,6 +677,8 @@ class PoseCorrector:
         self._path: SeedPath | None = None
         self._seed_offset = 0.0
         self._path_cache: np.ndarray | None = None
+        self._joints: np.ndarray | None = None
+        self._stamp: int | None = None
         n = max(1, int(round(self.cfg.stamp_offset_max / self.cfg.stamp_step)))
         self._grid = np.arange(-n, n + 1) * self.cfg.stamp_step       # s, candidate offsets
         self._cost = np.zeros(len(self._grid))
@@ -515,6 +689,10 @@ class PoseCorrector:
         """s, the stamp-offset estimate δ̂ (true capture ≈ frame stamp + δ̂ on the joint clock);
         0 until ``stamp_min_evidence`` is reached."""
         self.last_report: RegistrationReport | None = None
+        self.anchor_fit: dict | None = None
+        """What the last :meth:`anchor` call fitted, chosen or not: ``constant_residual`` (m),
+        ``n_frames`` and, when the joint model was solved, ``joint_residual`` (m), ``joint_snr``,
+        ``joint_bias`` and ``joint_bias_sd`` ((7,) rad); None before a solve."""
 
     @property
     def stamp_established(self) -> bool:
@@ -550,7 +728,8 @@ class PoseCorrector:
 
     def correct(self, points_scanner: np.ndarray, T_world_camera_kin: np.ndarray,
                 model_cloud: np.ndarray, seed_path: SeedPath | None = None,
-                seed_shift_ns: int = 0) -> tuple[np.ndarray, RegistrationReport]:
+                seed_shift_ns: int = 0, joints_q: np.ndarray | None = None,
+                stamp_ns: int | None = None) -> tuple[np.ndarray, RegistrationReport]:
         """The pose to integrate this frame with.
 
         Args:
@@ -566,6 +745,10 @@ class PoseCorrector:
                 stamp-offset fit, the motion guard and the transient rule use it.
             seed_shift_ns: int ns, the shift the seed was looked up with (normally
                 :attr:`stamp_shift_ns`; 0 when that stamp could not be bracketed).
+            joints_q: (7,) rad the measured joints ``T_world_camera_kin`` was computed from (kept
+                with an accepted frame's pair for the joint-bias anchor); None = unknown.
+            stamp_ns: int ns the frame's stamp (kept with an accepted frame's pair: the anchor's
+                drift model needs the frames' times); None = unknown.
 
         Returns:
             (T_world_camera (4, 4), :class:`RegistrationReport`). Raises ValueError for a
@@ -588,12 +771,14 @@ class PoseCorrector:
         self._path = seed_path
         self._seed_offset = int(seed_shift_ns) * 1e-9
         self._path_cache: np.ndarray | None = None
+        self._joints = None if joints_q is None else np.array(joints_q, dtype=np.float64).reshape(7)
+        self._stamp = None if stamp_ns is None else int(stamp_ns)
         T_pred = self.apply(T_kin)
         T_out, report = self._register(src, T_kin, T_pred, model, t0)
         self.last_report = report
         return T_out, report
 
-    def anchor(self) -> AnchorEstimate | None:
+    def anchor(self, fk: ScannerFK | None = None) -> AnchorEstimate | None:
         """The model's placement in world from the accepted frames, or None when they cannot tell.
 
         Registration keeps frames consistent with the model but the model sits wherever the
@@ -603,21 +788,57 @@ class PoseCorrector:
         ``anchor_max_frames`` evenly spaced accepted frames by :func:`_solve_anchor` (Gauss–Newton
         with a prior on ``Z``: directions the rotations cannot separate stay near ``Z = I`` and
         ``P`` takes the placement the kinematic poses agree on; ``AnchorEstimate.z_sd`` reports
-        how well ``Z`` was determined). None when ``anchor`` is off, fewer than
-        ``anchor_min_frames`` were accepted, or constant offsets do not explain the poses (RMS
-        field-of-view residual > ``anchor_max_residual``: drift, joint bias or other
-        configuration- or time-varying errors, where the first frames' placement is kept).
+        how well ``Z`` was determined).
+
+        With ``fk`` (the runtime's scanner FK) and the frames' measured joints
+        (:attr:`pair_joints`, from :meth:`correct`'s ``joints_q``), a joint-encoder bias is fitted
+        too (:func:`_solve_joint_anchor`, ``anchor_joint_bias``): that model is chosen when its
+        residual is ≤ ``anchor_joint_max_residual``, ≤ ``anchor_joint_max_ratio`` × the constant
+        model's and ≤ ``anchor_joint_vs_drift`` × that of a constant-plus-linear-drift model (fitted
+        on the frames' stamps, :attr:`pair_stamps`; skipped without them), and its bias is
+        ``anchor_joint_min_snr`` posterior sds from zero; otherwise the constant model is used
+        when its residual is ≤ ``anchor_max_residual``.
+
+        None when ``anchor`` is off, fewer than ``anchor_min_frames`` were accepted, or neither
+        model explains the poses (drift or other time-varying errors, where the first frames'
+        placement is kept).
+
+        Args:
+            fk: joints (7,) rad → T_world_scanner (4, 4), the FK the kinematic poses came from;
+                None = constant model only.
         """
         c = self.cfg
         if not c.anchor or len(self.pairs) < c.anchor_min_frames:
             return None
+        t0 = time.perf_counter()
         pick = np.unique(np.linspace(0, len(self.pairs) - 1, min(c.anchor_max_frames, len(self.pairs))).astype(int))
         K = np.array([self.pairs[i][0] for i in pick])
         M = np.array([self.pairs[i][1] for i in pick])
         P, Z, residual, sd = _solve_anchor(K, M, c)
+        joints = [self.pair_joints[i] for i in pick] if len(self.pair_joints) == len(self.pairs) else []
+        stamps = [self.pair_stamps[i] for i in pick] if len(self.pair_stamps) == len(self.pairs) else []
+        fit = None
+        self.anchor_fit = dict(constant_residual=residual, n_frames=len(pick))
+        if c.anchor_joint_bias and fk is not None and joints and all(q is not None for q in joints):
+            fit = _solve_joint_anchor(K, M, np.array(joints), fk, c)
+            self.anchor_fit.update(joint_residual=fit.residual, joint_snr=fit.snr, joint_bias=fit.joint_bias.copy(),
+                                   joint_bias_sd=fit.joint_bias_sd.copy())
+            drift_residual = math.inf          # the competing explanation: a drift growing along the scan
+            if stamps and all(t is not None for t in stamps):
+                tau = (np.array(stamps, dtype=np.float64) - stamps[0]) * 1e-9
+                drift_residual = _solve_joint_anchor(K, M, None, None, c, tau).residual
+                self.anchor_fit["drift_residual"] = drift_residual
+            if (fit.residual <= c.anchor_joint_max_residual and fit.residual <= c.anchor_joint_max_ratio * residual
+                    and fit.residual <= c.anchor_joint_vs_drift * drift_residual
+                    and fit.snr >= c.anchor_joint_min_snr):
+                return AnchorEstimate(fit.T_world_model, fit.T_camera_correction, fit.residual, len(pick), fit.z_sd,
+                                      "joint", fit.joint_bias, fit.joint_bias_sd, residual,
+                                      time.perf_counter() - t0)
         if residual > c.anchor_max_residual:
             return None
-        return AnchorEstimate(P, Z, residual, len(pick), sd)
+        return AnchorEstimate(P, Z, residual, len(pick), sd, "constant",
+                              None if fit is None else fit.joint_bias, None if fit is None else fit.joint_bias_sd,
+                              residual, time.perf_counter() - t0)
 
     def _reject(self, reason: str, T_pred: np.ndarray, t0: float, **info) -> tuple[np.ndarray, RegistrationReport]:
         c = self.cfg
@@ -764,6 +985,8 @@ class PoseCorrector:
         self._tracking = True                                 # the prediction was within reach
         T = _orthonormal(T)
         self.pairs.append((T_kin.copy(), T))
+        self.pair_joints.append(self._joints)
+        self.pair_stamps.append(self._stamp)
         # A frame moving so fast that the stamp uncertainty alone could explain its correction
         # is integrated with its own registration but does not move the offset (the error is
         # transient: it goes when the arm stops).

@@ -277,14 +277,16 @@ class ScanSession:
         Returns:
             ((N, 3) float32 m, the anchor applied): the memory's accumulated cloud mapped by the
             corrector's :meth:`~oralscan.runtime.registration.PoseCorrector.anchor` estimate
-            (removes the rigid offset constant pose errors leave in a registered scan), or the
+            (given :meth:`scanner_fk` and the frames' joints, so it can fit a joint-encoder bias;
+            removes the rigid offset constant pose errors leave in a registered scan), or the
             cloud as is (anchor None) without a corrector or when the accepted frames cannot
             tell where the model sits. The memory itself is not changed.
         """
         if self.memory is None:
             raise SessionError("ScanSession.reconstruction before reset(workspace)")
         cloud = self.memory.cloud()
-        est = None if self.corrector is None or not self.corrector.cfg.enabled else self.corrector.anchor()
+        est = (None if self.corrector is None or not self.corrector.cfg.enabled
+               else self.corrector.anchor(self.scanner_fk))
         if est is None:
             return np.array(cloud, dtype=np.float32), None
         P = est.T_world_model
@@ -301,10 +303,19 @@ class ScanSession:
                 try:
                     joints = self._path_joints(history, int(stamp_ns) + int(d))
                 except StampError as exc:
-                    joints = history.latest() if exc.reason == "future" else fallback
+                    joints = self._reading(history.latest()) if exc.reason == "future" else fallback
                 out[i] = self.T_world_base @ self.kinematics.fk(joints.q, "scanner")
             return out
         return path
+
+    def scanner_fk(self, q: np.ndarray) -> np.ndarray:
+        """(4, 4) T_world_scanner at measured joints ``q`` (7,) rad: the FK the kinematic capture
+        pose comes from (the scan-end joint-bias anchor fits against it)."""
+        return self.T_world_base @ self.kinematics.fk(q, "scanner")
+
+    def _reading(self, sample: JointSample) -> JointSample:
+        """The joint state as the runtime reads it (the twin adds its injected encoder bias)."""
+        return sample
 
     def _path_joints(self, history: JointStateHistory, stamp_ns: int) -> JointSample:
         """The joint state the capture-pose lookup pairs with ``stamp_ns`` (raises StampError)."""
@@ -350,7 +361,8 @@ class ScanSession:
             c = self.corrector.cfg
             T_cam, reg = self.corrector.correct(depth_points(depth, K, c.depth_min, c.depth_max), T_kin,
                                                 self.memory.cloud(),
-                                                self._seed_path(history, frame.stamp_ns, captured.joints), shift)
+                                                self._seed_path(history, frame.stamp_ns, captured.joints), shift,
+                                                captured.joints.q, int(frame.stamp_ns))
             if not reg.integrate:
                 self.drops.count("registration")
                 return None

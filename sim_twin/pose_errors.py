@@ -146,10 +146,12 @@ class PoseErrorModel:
         self.T_world_base = np.asarray(T_world_base, dtype=np.float64)
         self._true = kinematics
         E = make_pose(so3_exp(np.asarray(errors.handeye_rotation)), np.asarray(errors.handeye_translation))
-        self._believed = (kinematics if not (any(errors.handeye_translation) or any(errors.handeye_rotation))
-                          else Kinematics(T_flange_scanner=kinematics.T_flange_scanner @ E,
-                                          T_scanner_tcp=kinematics.T_scanner_tcp))
-        self._bias = np.asarray(errors.joint_bias, dtype=np.float64)
+        self.believed_kinematics = (kinematics if not (any(errors.handeye_translation) or any(errors.handeye_rotation))
+                                    else Kinematics(T_flange_scanner=kinematics.T_flange_scanner @ E,
+                                                    T_scanner_tcp=kinematics.T_scanner_tcp))
+        """The runtime's robot model (its mount carries the hand-eye error)."""
+        self.joint_bias = np.asarray(errors.joint_bias, dtype=np.float64)
+        """(7,) rad added to every joint reading."""
         self.offset_ns = int(round(errors.stamp_offset * 1e9))
         """int ns, the injected stamp offset."""
         self._seed = seed
@@ -171,8 +173,8 @@ class PoseErrorModel:
             StampError: the (offset) stamp is not bracketed by the history.
         """
         e = self.errors
-        q = history.at(int(stamp_ns) + self.offset_ns).q + self._bias
-        T = self.T_world_base @ self._believed.fk(q, "scanner")
+        q = history.at(int(stamp_ns) + self.offset_ns).q + self.joint_bias
+        T = self.T_world_base @ self.believed_kinematics.fk(q, "scanner")
         tau = (int(stamp_ns) - self._start_ns) * 1e-9
         if any(e.drift_rotation_rate):
             T[:3, :3] = so3_exp(np.asarray(e.drift_rotation_rate) * tau) @ T[:3, :3]
@@ -259,8 +261,7 @@ class SurfaceFit:
 
 class _BelievedPoseResolver(CapturePoseResolver):
     """Capture pose = the believed pose (errors applied) at the lookup stamp; its joint state is
-    the one the runtime pairs the frame with (the stamp offset applied, no bias: the velocity
-    the runtime sees)."""
+    the one the runtime reads for the frame (the stamp offset and the joint bias applied)."""
 
     def __init__(self, model: PoseErrorModel, kinematics: Kinematics) -> None:
         super().__init__(kinematics, model.T_world_base)
@@ -268,8 +269,9 @@ class _BelievedPoseResolver(CapturePoseResolver):
 
     def resolve(self, history: JointStateHistory, stamp_ns: int, drops: DropCounter) -> CapturedPose | None:
         try:
-            T_kin, _ = self._model.believed_pose(history, stamp_ns)
-            joints = history.at(int(stamp_ns) + self._model.offset_ns)
+            T_kin, q = self._model.believed_pose(history, stamp_ns)
+            s = history.at(int(stamp_ns) + self._model.offset_ns)
+            joints = JointSample(s.stamp_ns, q, s.dq)
         except StampError as exc:
             drops.count(exc.reason)
             return None
@@ -306,9 +308,17 @@ class PerturbedScanSession(ScanSession):
         self.log = PoseLog()
 
     def _path_joints(self, history: JointStateHistory, stamp_ns: int) -> JointSample:
-        """The runtime's joint clock is off by the injected stamp offset (the corrector's seed
-        path sees the same joint states as its seed)."""
-        return history.at(int(stamp_ns) + self.error_model.offset_ns)
+        """The runtime's joint clock is off by the injected stamp offset and its readings by the
+        joint bias (the corrector's seed path sees the same joint states as its seed)."""
+        return self._reading(history.at(int(stamp_ns) + self.error_model.offset_ns))
+
+    def _reading(self, sample: JointSample) -> JointSample:
+        """The reading carries the injected joint bias."""
+        return JointSample(sample.stamp_ns, sample.q + self.error_model.joint_bias, sample.dq)
+
+    def scanner_fk(self, q: np.ndarray) -> np.ndarray:
+        """(4, 4) T_world_scanner at joints ``q`` (7,) rad with the runtime's (believed) mount."""
+        return self.T_world_base @ self.error_model.believed_kinematics.fk(q, "scanner")
 
     def step(self, frame: DepthFrame, history: JointStateHistory) -> StepRecord | None:
         """As :meth:`ScanSession.step`, with the perturbed capture pose; logs the poses of an

@@ -11,10 +11,10 @@ import pytest
 from oralscan.drivers.config import ConfigError, from_dict
 from oralscan.drivers.transforms import make_pose, so3_exp
 from oralscan.runtime.kinematics import Kinematics
-from oralscan.runtime.pose_history import JointStateHistory
+from oralscan.runtime.pose_history import DropCounter, JointStateHistory
 from oralscan.runtime.registration import PoseCorrector, RegistrationConfig
-from oralscan.sim_twin.pose_errors import (PoseErrorConfig, PoseErrorModel, PoseErrorRandomization,
-                                           sample_pose_errors)
+from oralscan.sim_twin.pose_errors import (PerturbedScanSession, PoseErrorConfig, PoseErrorModel,
+                                           PoseErrorRandomization, sample_pose_errors)
 
 Q0 = np.array([0.0, -0.3, 0.0, -2.2, 0.0, 2.0, 0.785])
 DQ = np.array([0.2, -0.1, 0.15, 0.1, -0.2, 0.1, 0.3])   # rad/s
@@ -58,6 +58,25 @@ def test_joint_bias_is_added_to_the_readings(kin):
     T, q = m.believed_pose(h, 250_000_000)
     np.testing.assert_allclose(q, h.at(250_000_000).q + np.array(bias))
     np.testing.assert_allclose(T, kin.fk(q, "scanner"), atol=1e-12)
+
+
+def test_session_reads_biased_joints_and_fits_with_the_believed_mount(kin):
+    bias = (0.0, -0.001, 0.002, 0.0, 0.0, -0.002, 0.001)
+    E = make_pose(so3_exp(np.array([0.005, 0.0, -0.003])), np.array([0.0005, 0.0, 0.0]))
+    errors = PoseErrorConfig(joint_bias=bias, handeye_rotation=(0.005, 0.0, -0.003), handeye_translation=(0.0005, 0.0, 0.0),
+                             stamp_offset=-0.02)
+    session = PerturbedScanSession(None, kin, errors=errors)      # the policy is not used here
+    h = _history()
+    captured = session._resolver.resolve(h, 500_000_000, DropCounter())
+    expect = h.at(480_000_000).q + np.array(bias)                 # what the runtime reads
+    np.testing.assert_allclose(captured.joints.q, expect)
+    np.testing.assert_allclose(session._path_joints(h, 500_000_000).q, expect)
+    # the seed path past the newest joint state takes the newest reading, bias included
+    path = session._seed_path(h, 1_000_000_000, captured.joints)(np.array([0, 50_000_000]))
+    np.testing.assert_allclose(path[1], kin.fk(h.latest().q + np.array(bias), "scanner"), atol=1e-12)
+    # the corrector's pairs get these joints; the joint-bias anchor fits with the runtime's FK
+    np.testing.assert_allclose(session.scanner_fk(expect), captured.T_world_scanner, atol=1e-12)
+    np.testing.assert_allclose(session.scanner_fk(expect), kin.fk(expect, "scanner") @ E, atol=1e-12)
 
 
 def test_stamp_offset_pairs_an_older_joint_state(kin):

@@ -98,6 +98,9 @@ def test_session_corrector_recovers_a_known_offset_over_a_few_frames(world):
     assert np.all(kin_err > 4e-4)
     assert np.all(used_err[1:] < 3e-5), used_err          # from the second frame on: within 30 µm
     assert corrector.accepted == 5 and session.drops.total == 0
+    # each accepted pair keeps the measured joints and the stamp its kinematic pose came from
+    np.testing.assert_allclose(np.array(corrector.pair_joints), np.array(world["qs"][1:6]), atol=1e-12)
+    assert corrector.pair_stamps == [k * PERIOD_NS for k in range(5)]
     assert len(session.memory.cloud()) > n_before         # the frames were integrated
     # the filtered offset is the inverse of the injected error
     np.testing.assert_allclose(corrector.T_corr, np.linalg.inv(E), atol=5e-4)
