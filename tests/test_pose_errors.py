@@ -165,5 +165,7 @@ def test_lockstep_correction_removes_drift(rollout):
     ep = rollout.run_perturbed(_sweep(rollout), e, corrector)
     kin_err, used_err = ep.log.surface_errors("kin"), ep.log.surface_errors("used")
     assert corrector.accepted >= ep.result.executed_steps // 2
-    late = slice(len(kin_err) // 2, None)              # drift has grown; the model exists
+    # the last third: drift has grown and the model exists (the motion guard keeps the first
+    # frames out until registration can check them, so the offset starts converging later)
+    late = slice(2 * len(kin_err) // 3, None)
     assert np.mean(used_err[late]) < 0.3 * np.mean(kin_err[late])
