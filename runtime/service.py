@@ -14,6 +14,8 @@ Threads and who owns what:
   :meth:`ScanSession.step` (memory, observation, policy), validates the action and target with the
   supervisor's pure checks and hands the accepted target to the control loop through a latest-value
   slot. numpy and onnxruntime release the GIL; the control tick is never waiting on it.
+* **Reconstruction thread** — one per finished scan: publishes :meth:`ScanSession.reconstruction`
+  (the scan-end re-anchoring solve) as the scan's last cloud, off the control loop.
 * **Recorder thread** — drains one bounded ring of everything to record (every bus message as
   received, and every message the runtime published) into the MCAP file, so no tick ever waits
   on the disk.
@@ -449,7 +451,7 @@ class RuntimeService:
         """Begin a scan: idle → approach. ``params`` may override ``workspace`` keys.
 
         Raises:
-            IllegalTransition: not idle. ValueError: bad workspace parameters.
+            IllegalTransition: not idle, or the last scan's reconstruction is still being published. ValueError: bad workspace parameters.
         """
         params = dict(params or {})
         if "workspace" in params:
@@ -458,12 +460,12 @@ class RuntimeService:
             self.workspace = from_dict(WorkspaceConfig, merged, prefix="workspace")
         if params:
             raise ValueError(f"unknown scan parameter(s) {sorted(params)}; allowed: workspace")
+        if self._final_cloud is not None and self._final_cloud.is_alive():  # never block the loop on it
+            raise IllegalTransition("the last scan's reconstruction is still being published; start again")
         self.supervisor.scan.start()
         self.supervisor.set_workspace(WorkspaceFrame(
             p_base_centre=(self.T_base_world @ np.r_[self.workspace.centre_array, 1.0])[:3],
             R_base_world=self.T_base_world[:3, :3]))
-        if self._final_cloud is not None:  # the last scan's reconstruction is out before a reset
-            self._final_cloud.join()
         self.session.reset(self.workspace)
         self.gate.reset()
         self._termination = None
@@ -546,7 +548,7 @@ class RuntimeService:
         """Thread: the scan's last ``cloud`` is :meth:`ScanSession.reconstruction` — the memory's
         cloud re-anchored by the pose corrector's scan-end solve when it can tell where the model
         sits, else the cloud as is. Off the control loop (the solve takes milliseconds or more);
-        it waits for a perception step still running, and the next scan's start waits for it."""
+        it waits for a perception step still running, and a scan start is refused until it is done."""
         deadline = time.monotonic() + self.cfg.perception.step_timeout_s
         while self._worker_busy_since is not None and time.monotonic() < deadline:
             time.sleep(0.005)

@@ -43,7 +43,8 @@ from oralscan.runtime.workspace import clamp_to_workspace
 from oralscan.sim_twin.coverage import CoverageConfig
 from oralscan.sim_twin.curriculum import Curriculum, CurriculumConfig
 from oralscan.sim_twin.jaws import HELD_OUT_SEEDS, TRAIN_SEEDS, generate_jaw
-from oralscan.sim_twin.pose_errors import PerturbedScanSession, PoseErrorRandomization, sample_pose_errors
+from oralscan.sim_twin.pose_errors import (PerturbedScanSession, PoseErrorConfig, PoseErrorRandomization,
+                                          push_rest_history, sample_pose_errors)
 from oralscan.sim_twin.reward import TERMS, RewardConfig, RewardFunction, snapshot
 from oralscan.sim_twin.rollout import LockstepRollout, RolloutConfig
 
@@ -183,9 +184,7 @@ class ScanEnv:
         ro.arm.reset(ro.q_start)
         self.session.reset(rc.workspace, self._feed_tracker)
         self.t_ns = 0
-        lead = 0 if self.pose_errors is None else int(np.ceil(-self.pose_errors.stamp_offset / rc.tick))
-        for k in range(-lead, 1):  # the arm at rest before the start: a negative stamp offset is bracketed
-            self.history.push(k * rc.tick_ns, ro.arm.q, ro.arm.dq)
+        push_rest_history(self.history, self.pose_errors or PoseErrorConfig(), rc.tick, ro.arm.q, ro.arm.dq)
         self.reward.reset(ro.reference.num_teeth)
         self.latched_at: int | None = None
         self.ep_return = 0.0

@@ -54,7 +54,7 @@ from oralscan.runtime.session import DecisionGate, ScanSession, SessionConfig, S
 from oralscan.sim_twin.metrics import episode_metrics, is_success, lower_tail_quantile
 from oralscan.sim_twin.rollout import EpisodeResult, LockstepRollout, RolloutError
 
-__all__ = ["PoseErrorConfig", "PoseErrorRandomization", "sample_pose_errors", "PoseErrorModel",
+__all__ = ["PoseErrorConfig", "PoseErrorRandomization", "sample_pose_errors", "push_rest_history", "PoseErrorModel",
            "PoseLog", "PROBE_POINTS", "SurfaceFit", "PerturbedScanSession", "PerturbedRollout", "PerturbedEpisode"]
 
 _V3 = tuple[float, float, float]
@@ -128,6 +128,15 @@ def sample_pose_errors(cfg: PoseErrorRandomization, rng: np.random.Generator) ->
         drift_rotation_rate=_random_vector(rng, cfg.drift_rotation_rate_max),
         jitter_translation_sd=float(rng.uniform(0.0, cfg.jitter_translation_sd_max)),
         jitter_rotation_sd=float(rng.uniform(0.0, cfg.jitter_rotation_sd_max)))
+
+
+def push_rest_history(history: JointStateHistory, errors: PoseErrorConfig, tick: float,
+                      q: np.ndarray, dq: np.ndarray) -> None:
+    """Joint states of the arm at rest (``q``, ``dq`` (7,)) every ``tick`` s from before t = 0 up
+    to t = 0, so that a negative stamp offset brackets a scan's first frames."""
+    tick_ns = int(round(tick * 1e9))
+    for k in range(-int(np.ceil(-errors.stamp_offset / tick)), 1):
+        history.push(k * tick_ns, q, dq)
 
 
 class PoseErrorModel:
@@ -379,10 +388,7 @@ class PerturbedRollout(LockstepRollout):
         session.reset(cfg.workspace, success, start_ns=0)
         gate.reset()
         t, tick_ns = 0, cfg.tick_ns
-        # The arm rests at the start pose before the scan: joint states from before t = 0 let a
-        # negative stamp offset bracket the first frames.
-        for k in range(-int(np.ceil(-errors.stamp_offset / cfg.tick)), 1):
-            history.push(k * tick_ns, arm.q, arm.dq)
+        push_rest_history(history, errors, cfg.tick, arm.q, arm.dq)
         tcp, policy_s, clamped = [], [], 0
         while not session.done:
             T_tcp = self.T_world_base @ kin.fk(arm.q, "tcp")
