@@ -109,7 +109,8 @@ def run_condition(task: tuple[int, str, bool, dict]) -> dict:
                 anchor=None if ep.anchor is None else dict(
                     residual=ep.anchor.residual, n_frames=ep.anchor.n_frames, z_sd=list(ep.anchor.z_sd),
                     translation=float(np.linalg.norm(ep.anchor.T_world_model[:3, 3])), model=ep.anchor.model,
-                    constant_residual=ep.anchor.constant_residual, elapsed_s=ep.anchor.elapsed_s,
+                    constant_residual=ep.anchor.constant_residual, noise_floor=ep.anchor.noise_floor,
+                    elapsed_s=ep.anchor.elapsed_s,
                     joint_bias=None if ep.anchor.joint_bias is None else ep.anchor.joint_bias.tolist(),
                     joint_bias_sd=None if ep.anchor.joint_bias_sd is None else ep.anchor.joint_bias_sd.tolist()),
                 anchor_fit=None if corrector is None or corrector.anchor_fit is None else {

@@ -52,11 +52,12 @@ the kinematic pose:
 8. **anchor** (scan end, :meth:`PoseCorrector.anchor`): the accepted frames' kinematic and
    registered poses give the model's placement in world by a regularised AX = YB solve (a
    prior keeps the camera-side residual small where the rotations cannot separate it from the
-   placement; its conditioning is reported), used only when constant offsets explain the poses
-   (``anchor_max_residual``); with the runtime's FK and the frames' measured joints a
-   joint-encoder bias is fitted too (``anchor_joint_bias``: ``K_i · FK(q_i)⁻¹ FK(q_i − b) · Z =
-   P · M_i``, joints 2–6), used when it explains the poses clearly better than constant offsets
-   and than a linear drift; ``ScanSession.reconstruction`` applies the chosen estimate.
+   placement; its conditioning is reported). Nested models, from the placement alone through a
+   constant camera-side residual (hand-eye) and a linear drift to a joint-encoder bias (with
+   the runtime's FK and the frames' measured joints: ``K_i · FK(q_i)⁻¹ FK(q_i − b) · Z =
+   P · M_i``, joints 2–6), are fitted, and the simplest that explains the poses is chosen: a
+   richer model must cut the residual above the per-frame noise floor by a set ratio;
+   ``ScanSession.reconstruction`` applies the chosen placement.
 
 Disabled (``enabled = false``, the default) :meth:`PoseCorrector.correct` returns the kinematic
 pose unchanged and costs nothing, so a runtime without the switch behaves exactly as before.
@@ -73,7 +74,7 @@ from __future__ import annotations
 import math
 import time
 from collections import Counter
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Callable
 
 import numpy as np
@@ -136,7 +137,7 @@ class RegistrationConfig:
                                      doc="accept: rotation of the ICP result from the prediction")
     max_translation: float = param(0.005, lo=0.0, hi=0.1, unit="m", doc="accept: translation of the total offset")
     max_rotation: float = param(0.09, lo=0.0, hi=1.0, unit="rad", doc="accept: rotation of the total offset")
-    min_update: float = param(0.00003, lo=0.0, hi=0.005, unit="m",
+    min_update: float = param(0.00006, lo=0.0, hi=0.005, unit="m",
                               doc="deadband: an accepted frame moving its points by less (RMS) leaves the offset")
     gain: float = param(1.0, lo=0.0, hi=1.0, lo_open=True,
                         doc="filter gain: fraction of an accepted frame's innovation taken into the offset")
@@ -184,9 +185,16 @@ class RegistrationConfig:
                                          doc="anchor solve: prior sd of Z's rotation")
     anchor_noise: float = param(0.00005, lo=1e-7, hi=0.01, unit="m",
                                 doc="anchor solve: per-coordinate noise of a registered field-of-view point")
-    anchor_max_residual: float = param(0.0001, lo=0.0, hi=0.01, unit="m",
-                                       doc="re-anchor only when constant (hand-eye, anchor) offsets explain the "
-                                           "registered poses to this RMS field-of-view displacement")
+    anchor_max_residual: float = param(0.0005, lo=0.0, hi=0.01, unit="m",
+                                       doc="re-anchor only when the chosen model explains the registered poses to "
+                                           "this RMS field-of-view displacement (beyond it the registration disagrees "
+                                           "with the kinematics; the first frames' placement is kept)")
+    anchor_camera_ratio: float = param(0.5, lo=0.0, hi=1.0,
+                                       doc="model choice: the camera-side residual Z is fitted only when it cuts the "
+                                           "placement model's residual above the noise floor to this fraction")
+    anchor_drift_ratio: float = param(0.8, lo=0.0, hi=1.0,
+                                      doc="model choice: a linear drift is added only when it cuts the residual "
+                                          "above the noise floor to this fraction")
     anchor_joint_bias: bool = param(True, doc="scan-end anchor: also fit a constant joint-encoder bias b "
                                               "(P·M_i = FK(q_i − b)·Z over the accepted frames' joints) and use it "
                                               "when it explains the poses clearly better than constant offsets")
@@ -263,23 +271,27 @@ class AnchorEstimate:
 
     Attributes:
         T_world_model: (4, 4) maps model points into world (apply it to the accumulated cloud).
-        T_camera_correction: (4, 4) the constant camera-side residual ``Z``:
-            ``T_world_camera_true ≈ T_world_camera_kin · Z`` (joint model:
+        T_camera_correction: (4, 4) the camera-side residual ``Z`` (identity for the placement
+            models): ``T_world_camera_true ≈ T_world_camera_kin · Z`` (joint model:
             ``T_world_camera_kin · FK(q)⁻¹ FK(q − joint_bias) · Z``).
-        residual: m, RMS field-of-view displacement of ``K_i · Z`` vs ``P · M_i``.
+        residual: m, RMS field-of-view displacement of the chosen model (``K_i · Z`` vs ``P · M_i``).
         n_frames: accepted frames the solve used.
         z_sd: (translation m, rotation rad) the posterior sd of ``Z``'s worst-determined
             translation and rotation directions (the solve's conditioning: near the prior sds
-            where the poses cannot separate ``Z`` from ``P``).
-        model: "constant" (``K_i · Z = P · M_i``) or "joint" (a joint-encoder bias too:
+            where the poses cannot separate ``Z`` from ``P``; NaN when ``Z`` was not fitted).
+        model: which model :meth:`PoseCorrector.anchor` chose: "placement" (``K_i = P · M_i``),
+            "constant" (``K_i · Z = P · M_i``), "placement+drift" / "constant+drift" (the same
+            with a linear drift along the scan), or "joint" (a joint-encoder bias too:
             ``K_i · FK(q_i)⁻¹ FK(q_i − b) · Z = P · M_i``).
         joint_bias: (7,) rad the estimated bias ``b`` (measured − true joints) of the joint
             model, whichever model was chosen (None when it was not solved: no joints or FK).
         joint_bias_sd: (7,) rad posterior sd of each joint's bias (near the prior sd for joints
             whose bias the scan cannot tell from ``P`` or ``Z``, e.g. the first and last joint).
-        constant_residual: m, the constant model's RMS residual (the joint model is chosen only
-            when its own ``residual`` is well below this).
+        constant_residual: m, the constant model's RMS residual.
         elapsed_s: wall time of the scan-end solve.
+        noise_floor: m, the per-frame part of the residuals no model explains (the model choice
+            compares residuals above it).
+        drift: (6,) (rad/s, m/s) the drift rates of a "+drift" model (zeros otherwise).
     """
 
     T_world_model: np.ndarray
@@ -292,6 +304,8 @@ class AnchorEstimate:
     joint_bias_sd: np.ndarray | None = None
     constant_residual: float = math.nan
     elapsed_s: float = 0.0
+    noise_floor: float = math.nan
+    drift: np.ndarray = field(default_factory=lambda: np.zeros(6))
 
 
 _FOV_CENTRE = np.array([0.0, 0.0, 0.0115])
@@ -329,61 +343,6 @@ def _skew(v: np.ndarray) -> np.ndarray:
                      np.stack([-v[:, 1], v[:, 0], z], -1)], 1)
 
 
-def _solve_anchor(K: np.ndarray, M: np.ndarray, cfg: RegistrationConfig,
-                  iterations: int = 3) -> tuple[np.ndarray, np.ndarray, float, tuple[float, float]]:
-    """Regularised AX = YB: ``K_i · Z ≈ P · M_i`` over the field-of-view probe points.
-
-    Gauss–Newton on ``Z ← Z · Exp(ζ)`` (scanner side) and ``P ← Exp(π) · P`` (world side, about
-    the probed points' centroid) from the identity, with a Gaussian prior on Z (sds
-    ``anchor_prior_translation`` / ``anchor_prior_rotation``; P is free: it is always observed)
-    and point noise ``anchor_noise``. Where the poses' rotations cannot separate Z from P (a
-    sweep about one axis) the prior keeps Z near identity and P becomes the placement that best
-    agrees with the kinematic poses on average.
-
-    Args:
-        K: (n, 4, 4) kinematic poses; M: (n, 4, 4) registered (model-frame) poses.
-
-    Returns:
-        (P (4, 4), Z (4, 4), RMS residual m, posterior sd of Z's worst (translation m, rotation
-        rad) direction after marginalising P).
-    """
-    x = _FOV_PROBE
-    n, m = len(K), len(x)
-    P, Z = np.eye(4), np.eye(4)
-    prior = np.concatenate([np.full(3, 1.0 / cfg.anchor_prior_rotation ** 2),
-                            np.full(3, 1.0 / cfg.anchor_prior_translation ** 2)])
-    w = 1.0 / cfg.anchor_noise ** 2
-    zeta_total = np.zeros(6)
-    for _ in range(iterations):
-        KZ = np.einsum("nij,jk->nik", K, Z)
-        a = np.einsum("nij,mj->nmi", KZ[:, :3, :3], x) + KZ[:, None, :3, 3]         # (n, m, 3)
-        b = np.einsum("ij,nmj->nmi", P[:3, :3], np.einsum("nij,mj->nmi", M[:, :3, :3], x) + M[:, None, :3, 3]) \
-            + P[:3, 3]
-        centre = b.reshape(-1, 3).mean(axis=0)
-        r = (a - b).reshape(-1, 3)                                                  # (n m, 3)
-        Jz = np.concatenate([np.einsum("nij,mjk->nmik", KZ[:, :3, :3], -_skew(x)).reshape(-1, 3, 3),
-                             np.repeat(KZ[:, :3, :3], m, axis=0)], axis=2)           # (n m, 3, 6)
-        Jp = np.concatenate([_skew(b.reshape(-1, 3) - centre), -np.broadcast_to(np.eye(3), (n * m, 3, 3))], axis=2)
-        J = np.concatenate([Jz, Jp], axis=2).reshape(-1, 12)
-        H = w * J.T @ J
-        g = w * J.T @ r.reshape(-1)
-        H[:6, :6] += np.diag(prior)
-        g[:6] += prior * zeta_total
-        step = -np.linalg.solve(H, g)
-        zeta, pi = step[:6], step[6:]
-        zeta_total += zeta
-        Z = Z @ make_pose(so3_exp(zeta[:3]), zeta[3:])
-        Pc = make_pose(so3_exp(pi[:3]), pi[3:] + centre - so3_exp(pi[:3]) @ centre)
-        P = Pc @ P
-    d = np.einsum("nij,jk->nik", K, Z) - np.einsum("ij,njk->nik", P, M)
-    disp = x @ np.swapaxes(d[:, :3, :3], 1, 2) + d[:, None, :3, 3]
-    residual = float(np.sqrt(np.mean(np.einsum("nij,nij->ni", disp, disp))))
-    S = H[:6, :6] - H[:6, 6:] @ np.linalg.solve(H[6:, 6:], H[6:, :6])              # Z's information
-    cov = np.linalg.inv(S)
-    sd = (float(np.sqrt(np.linalg.eigvalsh(cov[3:, 3:])[-1])), float(np.sqrt(np.linalg.eigvalsh(cov[:3, :3])[-1])))
-    return P, Z, residual, sd
-
-
 ScannerFK = Callable[[np.ndarray], np.ndarray]
 """FK the runtime believes: joints (7,) rad → T_world_scanner (4, 4)."""
 
@@ -396,16 +355,18 @@ effect goes into ``P`` / ``Z``)."""
 
 
 @dataclass(frozen=True)
-class JointAnchorFit:
-    """Result of :func:`_solve_joint_anchor` (all at the last Gauss–Newton iterate).
+class AnchorFit:
+    """Result of :func:`_solve_anchor` (all at the last Gauss–Newton iterate).
 
     Attributes:
-        T_world_model: (4, 4) ``P``; T_camera_correction: (4, 4) ``Z``.
+        T_world_model: (4, 4) ``P``; T_camera_correction: (4, 4) ``Z`` (identity when not fitted).
         joint_bias: (7,) rad ``b`` (0 for joints not fitted); joint_bias_sd: (7,) rad its
             posterior sd (0 where not fitted).
         snr: Mahalanobis distance of the fitted ``b`` from 0 under its posterior (0 without joints).
         drift: (6,) (rad/s, m/s) the drift rates (zeros when not fitted).
-        residual: m, RMS field-of-view residual; z_sd: (m, rad) Z's worst-determined sds.
+        residual: m, RMS field-of-view residual; z_sd: (m, rad) Z's worst-determined sds
+            (NaN when ``Z`` was not fitted).
+        residuals: (n, m, 3) m the probe residuals per frame (for the noise floor).
     """
 
     T_world_model: np.ndarray
@@ -416,40 +377,47 @@ class JointAnchorFit:
     drift: np.ndarray
     residual: float
     z_sd: tuple[float, float]
+    residuals: np.ndarray
 
 
-def _solve_joint_anchor(K: np.ndarray, M: np.ndarray, q: np.ndarray | None, fk: ScannerFK | None,
-                        cfg: RegistrationConfig, tau: np.ndarray | None = None,
-                        iterations: int = 4, h: float = 1e-6) -> JointAnchorFit:
-    """Regularised anchor with a joint-encoder bias and/or a linear drift:
+def _solve_anchor(K: np.ndarray, M: np.ndarray, cfg: RegistrationConfig, q: np.ndarray | None = None,
+                  fk: ScannerFK | None = None, tau: np.ndarray | None = None, camera: bool = True,
+                  iterations: int = 4, h: float = 1e-6) -> AnchorFit:
+    """One scan-end anchor model, regularised AX = YB with optional terms:
     ``K_i · D_i(b) · Z · x ≈ P · M_i · x + τ_i (ω × R_i x + v)`` over the field-of-view probes x.
 
-    ``D_i(b) = FK(q_i)⁻¹ · FK(q_i − b)``: a constant encoder bias ``b`` (measured = true + b)
-    moves the kinematic pose by a configuration-dependent amount that a constant ``Z`` / ``P``
-    cannot absorb; only joints :data:`_BIAS_JOINTS` are fitted. The drift term (``tau`` given:
-    τ_i s since the first frame, ``R_i`` the kinematic rotation) is a rotation ``ω`` about the
-    scanner's centre in world axes and a translation ``v``, growing linearly (the competing
-    explanation of a configuration-dependent error: both grow along the scan). Gauss–Newton from
-    ``b = 0, Z = P = I`` over ``b`` (prior sd ``anchor_prior_joint``), ``Z ← Z · Exp(ζ)`` (prior as
-    :func:`_solve_anchor`), ``P ← Exp(π) · P`` (free) and the drift (free);
-    forward-difference Jacobian in ``b`` (step ``h`` rad).
+    ``P`` (world side, the model's placement) is always fitted, free. ``Z`` (``camera``: the
+    camera-side residual, e.g. hand-eye) has a Gaussian prior (``anchor_prior_translation`` /
+    ``anchor_prior_rotation``): where the poses' rotations cannot separate it from ``P`` (a sweep
+    about one axis) it stays near identity and ``P`` takes the placement that best agrees with the
+    kinematic poses on average. ``D_i(b) = FK(q_i)⁻¹ · FK(q_i − b)`` (``q`` and ``fk`` given): a
+    constant encoder bias ``b`` (measured = true + b) moves the kinematic pose by a
+    configuration-dependent amount that a constant ``Z`` / ``P`` cannot absorb; only joints
+    :data:`_BIAS_JOINTS` are fitted (prior sd ``anchor_prior_joint``; forward-difference Jacobian,
+    step ``h`` rad). The drift term (``tau`` given: τ_i s since the first frame, ``R_i`` the
+    kinematic rotation) is a rotation ``ω`` about the scanner's centre in world axes and a
+    translation ``v``, growing linearly (free). Gauss–Newton from ``b = 0, Z = P = I`` on
+    ``Z ← Z · Exp(ζ)``, ``P ← Exp(π) · P`` (about the probed points' centroid), point noise
+    ``anchor_noise``.
 
     Args:
         K: (n, 4, 4) kinematic poses; M: (n, 4, 4) registered (model-frame) poses;
         q: (n, 7) rad the measured joints ``K`` was computed from and fk the runtime's scanner
-            FK, or both None (no bias); tau: (n,) s frame times, or None (no drift).
+            FK, or both None (no bias); tau: (n,) s frame times, or None (no drift);
+        camera: fit ``Z`` (False: ``Z = I``).
     """
     x = _FOV_PROBE
     n, m = len(K), len(x)
     nb = 0 if q is None else len(_BIAS_JOINTS)
+    nz = 6 if camera else 0
     nd = 0 if tau is None else 6
     KF = None if q is None else np.einsum("nij,njk->nik", K, np.array([invert_pose(fk(qi)) for qi in q]))
     b, P, Z = np.zeros(7), np.eye(4), np.eye(4)
     drift = np.zeros(6)
     zeta_total = np.zeros(6)
     prior = np.concatenate([np.full(nb, 1.0 / cfg.anchor_prior_joint ** 2),
-                            np.full(3, 1.0 / cfg.anchor_prior_rotation ** 2),
-                            np.full(3, 1.0 / cfg.anchor_prior_translation ** 2)])
+                            np.full(nz // 2, 1.0 / cfg.anchor_prior_rotation ** 2),
+                            np.full(nz // 2, 1.0 / cfg.anchor_prior_translation ** 2)])
     w = 1.0 / cfg.anchor_noise ** 2
     xh = np.concatenate([x, np.ones((m, 1))], axis=1)                            # (m, 4)
     Rx = np.einsum("nij,mj->nmi", K[:, :3, :3], x)                               # (n, m, 3) probes about the centre
@@ -468,9 +436,9 @@ def _solve_joint_anchor(K: np.ndarray, M: np.ndarray, q: np.ndarray | None, fk: 
         r = a - c
         if nd:
             r = r - tau[:, None, None] * (np.cross(drift[:3], Rx) + drift[3:])
-        r = r.reshape(-1, 3)
         if it == iterations:
             break
+        r = r.reshape(-1, 3)
         centre = c.reshape(-1, 3).mean(axis=0)
         blocks = []
         if nb:
@@ -481,8 +449,9 @@ def _solve_joint_anchor(K: np.ndarray, M: np.ndarray, q: np.ndarray | None, fk: 
                 e[j] = h
                 Jb[:, :, :, k] = (np.einsum("nij,mj->nmi", camera_poses(b + e)[:, :3, :], Zx) - a) / h
             blocks.append(Jb.reshape(-1, 3, nb))
-        blocks.append(np.concatenate([np.einsum("nij,mjk->nmik", AZ[:, :3, :3], -_skew(x)).reshape(-1, 3, 3),
-                                      np.repeat(AZ[:, :3, :3], m, axis=0)], axis=2))     # Z: (n m, 3, 6)
+        if nz:
+            blocks.append(np.concatenate([np.einsum("nij,mjk->nmik", AZ[:, :3, :3], -_skew(x)).reshape(-1, 3, 3),
+                                          np.repeat(AZ[:, :3, :3], m, axis=0)], axis=2))     # Z: (n m, 3, 6)
         blocks.append(np.concatenate([_skew(c.reshape(-1, 3) - centre),
                                       -np.broadcast_to(np.eye(3), (n * m, 3, 3))], axis=2))  # P
         if nd:
@@ -491,18 +460,20 @@ def _solve_joint_anchor(K: np.ndarray, M: np.ndarray, q: np.ndarray | None, fk: 
         J = np.concatenate(blocks, axis=2).reshape(len(r) * 3, -1)
         H = w * J.T @ J
         g = w * J.T @ r.reshape(-1)
-        k = nb + 6
+        k = nb + nz
         H[:k, :k] += np.diag(prior)
-        g[:k] += prior * np.concatenate([b[_BIAS_JOINTS] if nb else np.zeros(0), zeta_total])
+        g[:k] += prior * np.concatenate([b[_BIAS_JOINTS] if nb else np.zeros(0), zeta_total if nz else np.zeros(0)])
         step = -np.linalg.solve(H, g)
         if nb:
             b[_BIAS_JOINTS] += step[:nb]
-        zeta, pi = step[nb:nb + 6], step[nb + 6:nb + 12]
-        drift += step[nb + 12:] if nd else 0.0
-        zeta_total += zeta
-        Z = Z @ make_pose(so3_exp(zeta[:3]), zeta[3:])
+        if nz:
+            zeta = step[nb:nb + 6]
+            zeta_total += zeta
+            Z = Z @ make_pose(so3_exp(zeta[:3]), zeta[3:])
+        pi = step[k:k + 6]
+        drift += step[k + 6:] if nd else 0.0
         P = make_pose(so3_exp(pi[:3]), pi[3:] + centre - so3_exp(pi[:3]) @ centre) @ P
-    residual = float(np.sqrt(np.mean(np.einsum("ij,ij->i", r, r))))
+    residual = float(np.sqrt(np.mean(np.einsum("nmi,nmi->nm", r, r))))
     cov = np.linalg.inv(H)
     sd_b, snr = np.zeros(7), 0.0
     if nb:
@@ -510,9 +481,66 @@ def _solve_joint_anchor(K: np.ndarray, M: np.ndarray, q: np.ndarray | None, fk: 
         sd_b[_BIAS_JOINTS] = np.sqrt(np.diag(cov_b))
         bb = b[_BIAS_JOINTS]
         snr = float(np.sqrt(max(0.0, bb @ np.linalg.solve(cov_b, bb))))
-    z_sd = (float(np.sqrt(np.linalg.eigvalsh(cov[nb + 3:nb + 6, nb + 3:nb + 6])[-1])),
-            float(np.sqrt(np.linalg.eigvalsh(cov[nb:nb + 3, nb:nb + 3])[-1])))
-    return JointAnchorFit(P, Z, b, sd_b, snr, drift, residual, z_sd)
+    z_sd = (math.nan, math.nan)
+    if nz:
+        z_sd = (float(np.sqrt(np.linalg.eigvalsh(cov[nb + 3:nb + 6, nb + 3:nb + 6])[-1])),
+                float(np.sqrt(np.linalg.eigvalsh(cov[nb:nb + 3, nb:nb + 3])[-1])))
+    return AnchorFit(P, Z, b, sd_b, snr, drift, residual, z_sd, r)
+
+
+_AT_FLOOR = 1.1
+"""A scan-end model whose RMS residual is within this factor of the noise floor already explains
+the poses: no richer model is tried on top of it (the rest is per-frame noise)."""
+
+
+def _noise_floor(residuals: np.ndarray) -> float:
+    """m: the white part of a fit's probe residuals (n, m, 3), from consecutive frames:
+    ``sqrt(mean |r_{i+1} − r_i|² / 2)``. Per-frame noise (jitter, ICP noise) is independent
+    between frames and counts in full; a systematic error the model misses changes slowly along
+    the scan and hardly counts. 0 for fewer than two frames."""
+    if len(residuals) < 2:
+        return 0.0
+    d = np.diff(residuals, axis=0)
+    return float(np.sqrt(np.mean(np.einsum("nmi,nmi->nm", d, d)) / 2.0))
+
+
+def _choose_model(residual: dict[str, float], floor: float, camera_ratio: float, drift_ratio: float | None) -> str:
+    """The simplest nested scan-end model that explains the poses (:meth:`PoseCorrector.anchor`).
+
+    From ``placement``, a term — the camera-side ``Z`` (``camera_ratio``) or the drift
+    (``drift_ratio``; None = no drift models) — is added when it cuts the model's residual
+    above the noise floor, ``sqrt(max(r² − floor², 0))``, to that ratio, the camera term tried
+    first; from ``placement``, both at once count against the product of the ratios. A model
+    within :data:`_AT_FLOOR` of the floor gets nothing more.
+
+    Args:
+        residual: m, the RMS residual of "placement", "constant" and, with ``drift_ratio``,
+            "placement+drift" and "constant+drift".
+        floor: m, the noise floor (:func:`_noise_floor`).
+
+    Returns:
+        the chosen model's name.
+    """
+    def excess(name: str) -> float:
+        return math.sqrt(max(residual[name] ** 2 - floor ** 2, 0.0))
+
+    def earns(richer: str, simpler: str, ratio: float) -> bool:
+        return residual[simpler] > _AT_FLOOR * floor and excess(richer) < ratio * excess(simpler)
+
+    def name(terms: set[str]) -> str:
+        return ("constant" if "camera" in terms else "placement") + ("+drift" if "drift" in terms else "")
+
+    ratios = {"camera": camera_ratio} | ({} if drift_ratio is None else {"drift": drift_ratio})
+    chosen: set[str] = set()
+    while len(chosen) < len(ratios):
+        step = next((t for t in ratios if t not in chosen and earns(name(chosen | {t}), name(chosen), ratios[t])),
+                    None)
+        if step is None:
+            if not chosen and len(ratios) == 2 and earns(name(set(ratios)), name(chosen), math.prod(ratios.values())):
+                chosen = set(ratios)                          # the two together, where neither alone earns
+            break
+        chosen.add(step)
+    return name(chosen)
 
 
 def _se3_log(T: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -690,9 +718,12 @@ class PoseCorrector:
         0 until ``stamp_min_evidence`` is reached."""
         self.last_report: RegistrationReport | None = None
         self.anchor_fit: dict | None = None
-        """What the last :meth:`anchor` call fitted, chosen or not: ``constant_residual`` (m),
-        ``n_frames`` and, when the joint model was solved, ``joint_residual`` (m), ``joint_snr``,
-        ``joint_bias`` and ``joint_bias_sd`` ((7,) rad); None before a solve."""
+        """What the last :meth:`anchor` call fitted, chosen or not: ``model`` (the chosen one),
+        ``n_frames``, ``noise_floor`` (m), each fitted model's RMS residual (m:
+        ``placement_residual``, ``constant_residual``, ``placement_drift_residual`` and
+        ``constant_drift_residual`` with stamps, ``joint_residual`` with joints and FK) and, for
+        the joint model, ``joint_snr``, ``joint_bias`` and ``joint_bias_sd`` ((7,) rad); None
+        before a solve."""
 
     @property
     def stamp_established(self) -> bool:
@@ -781,31 +812,38 @@ class PoseCorrector:
     def anchor(self, fk: ScannerFK | None = None) -> AnchorEstimate | None:
         """The model's placement in world from the accepted frames, or None when they cannot tell.
 
-        Registration keeps frames consistent with the model but the model sits wherever the
-        first frames put it. With constant errors the registered poses ``M_i`` (model frame) and
-        the kinematic ones ``K_i`` relate as ``K_i · Z = P · M_i`` (``Z`` the camera-side
-        hand-eye residual, ``P = T_world_model``): an AX = YB problem, solved over up to
-        ``anchor_max_frames`` evenly spaced accepted frames by :func:`_solve_anchor` (Gauss–Newton
-        with a prior on ``Z``: directions the rotations cannot separate stay near ``Z = I`` and
-        ``P`` takes the placement the kinematic poses agree on; ``AnchorEstimate.z_sd`` reports
-        how well ``Z`` was determined).
+        Registration keeps frames consistent with the model, but the model sits wherever the
+        first frames put it. The registered poses ``M_i`` (model frame) and the kinematic ones
+        ``K_i`` relate as ``K_i · Z ≈ P · M_i`` plus what time- or configuration-dependent errors
+        add (``P = T_world_model``; ``Z`` the camera-side residual, e.g. hand-eye).
+        :func:`_solve_anchor` fits ``P`` with a choice of terms over up to ``anchor_max_frames``
+        evenly spaced accepted frames, and the simplest model that explains the poses is chosen;
+        each step must earn its terms:
 
-        With ``fk`` (the runtime's scanner FK) and the frames' measured joints
-        (:attr:`pair_joints`, from :meth:`correct`'s ``joints_q``), a joint-encoder bias is fitted
-        too (:func:`_solve_joint_anchor`, ``anchor_joint_bias``): that model is chosen when its
-        residual is ≤ ``anchor_joint_max_residual``, ≤ ``anchor_joint_max_ratio`` × the constant
-        model's and ≤ ``anchor_joint_vs_drift`` × that of a constant-plus-linear-drift model (fitted
-        on the frames' stamps, :attr:`pair_stamps`; skipped without them), and its bias is
-        ``anchor_joint_min_snr`` posterior sds from zero; otherwise the constant model is used
-        when its residual is ≤ ``anchor_max_residual``.
+        1. ``placement``: ``P`` alone (where the kinematic poses agree, on average, the model is);
+        2. ``constant``: ``P`` and ``Z``, when that cuts the excess residual (below) to
+           ``anchor_camera_ratio`` of the placement model's;
+        3. ``+drift`` (with :attr:`pair_stamps`): a linear drift added to the model so far, when
+           that cuts the excess residual to ``anchor_drift_ratio``; from ``placement``, both steps
+           at once (``constant+drift``) count against the product of the two ratios;
+        4. ``joint`` (with ``fk`` and :attr:`pair_joints`): ``P``, ``Z`` and a joint-encoder bias,
+           chosen instead when its residual is ≤ ``anchor_joint_max_residual``, ≤
+           ``anchor_joint_max_ratio`` × the constant model's and ≤ ``anchor_joint_vs_drift`` × the
+           constant+drift model's, and its bias is ``anchor_joint_min_snr`` posterior sds from 0.
 
-        None when ``anchor`` is off, fewer than ``anchor_min_frames`` were accepted, or neither
-        model explains the poses (drift or other time-varying errors, where the first frames'
-        placement is kept).
+        The excess residual is the part above the noise floor (:func:`_noise_floor` of the
+        richest time model's residuals: jitter, ICP noise), which no model can explain; without
+        it a large per-frame jitter would make every model look alike. The chosen model is
+        applied only when its residual is ≤ ``anchor_max_residual``.
+
+        None when ``anchor`` is off, fewer than ``anchor_min_frames`` were accepted, or the chosen
+        model's residual is above ``anchor_max_residual`` (the registered poses disagree with the
+        kinematic ones beyond these models; the first frames' placement is kept). What every
+        model fitted is kept in :attr:`anchor_fit`.
 
         Args:
             fk: joints (7,) rad → T_world_scanner (4, 4), the FK the kinematic poses came from;
-                None = constant model only.
+                None = no joint model.
         """
         c = self.cfg
         if not c.anchor or len(self.pairs) < c.anchor_min_frames:
@@ -814,31 +852,39 @@ class PoseCorrector:
         pick = np.unique(np.linspace(0, len(self.pairs) - 1, min(c.anchor_max_frames, len(self.pairs))).astype(int))
         K = np.array([self.pairs[i][0] for i in pick])
         M = np.array([self.pairs[i][1] for i in pick])
-        P, Z, residual, sd = _solve_anchor(K, M, c)
         joints = [self.pair_joints[i] for i in pick] if len(self.pair_joints) == len(self.pairs) else []
         stamps = [self.pair_stamps[i] for i in pick] if len(self.pair_stamps) == len(self.pairs) else []
-        fit = None
-        self.anchor_fit = dict(constant_residual=residual, n_frames=len(pick))
+        tau = None
+        if stamps and all(t is not None for t in stamps):
+            tau = (np.array(stamps, dtype=np.float64) - stamps[0]) * 1e-9
+        fits = {"placement": _solve_anchor(K, M, c, camera=False), "constant": _solve_anchor(K, M, c)}
+        if tau is not None:
+            fits["placement+drift"] = _solve_anchor(K, M, c, tau=tau, camera=False)
+            fits["constant+drift"] = _solve_anchor(K, M, c, tau=tau)
+        floor = _noise_floor(fits["constant+drift" if tau is not None else "constant"].residuals)
+
+        model = _choose_model({k: f.residual for k, f in fits.items()}, floor, c.anchor_camera_ratio,
+                              None if tau is None else c.anchor_drift_ratio)
         if c.anchor_joint_bias and fk is not None and joints and all(q is not None for q in joints):
-            fit = _solve_joint_anchor(K, M, np.array(joints), fk, c)
-            self.anchor_fit.update(joint_residual=fit.residual, joint_snr=fit.snr, joint_bias=fit.joint_bias.copy(),
-                                   joint_bias_sd=fit.joint_bias_sd.copy())
-            drift_residual = math.inf          # the competing explanation: a drift growing along the scan
-            if stamps and all(t is not None for t in stamps):
-                tau = (np.array(stamps, dtype=np.float64) - stamps[0]) * 1e-9
-                drift_residual = _solve_joint_anchor(K, M, None, None, c, tau).residual
-                self.anchor_fit["drift_residual"] = drift_residual
-            if (fit.residual <= c.anchor_joint_max_residual and fit.residual <= c.anchor_joint_max_ratio * residual
-                    and fit.residual <= c.anchor_joint_vs_drift * drift_residual
-                    and fit.snr >= c.anchor_joint_min_snr):
-                return AnchorEstimate(fit.T_world_model, fit.T_camera_correction, fit.residual, len(pick), fit.z_sd,
-                                      "joint", fit.joint_bias, fit.joint_bias_sd, residual,
-                                      time.perf_counter() - t0)
-        if residual > c.anchor_max_residual:
+            fit = fits["joint"] = _solve_anchor(K, M, c, q=np.array(joints), fk=fk)
+            vs_drift = math.inf if tau is None else fits["constant+drift"].residual
+            if (fit.residual <= c.anchor_joint_max_residual
+                    and fit.residual <= c.anchor_joint_max_ratio * fits["constant"].residual
+                    and fit.residual <= c.anchor_joint_vs_drift * vs_drift and fit.snr >= c.anchor_joint_min_snr):
+                model = "joint"
+        self.anchor_fit = dict(model=model, n_frames=len(pick), noise_floor=floor,
+                               **{f"{k.replace('+', '_')}_residual": f.residual for k, f in fits.items()})
+        joint = fits.get("joint")
+        if joint is not None:
+            self.anchor_fit.update(joint_snr=joint.snr, joint_bias=joint.joint_bias.copy(),
+                                   joint_bias_sd=joint.joint_bias_sd.copy())
+        best = fits[model]
+        if best.residual > c.anchor_max_residual:
             return None
-        return AnchorEstimate(P, Z, residual, len(pick), sd, "constant",
-                              None if fit is None else fit.joint_bias, None if fit is None else fit.joint_bias_sd,
-                              residual, time.perf_counter() - t0)
+        return AnchorEstimate(best.T_world_model, best.T_camera_correction, best.residual, len(pick), best.z_sd,
+                              model, None if joint is None else joint.joint_bias,
+                              None if joint is None else joint.joint_bias_sd, fits["constant"].residual,
+                              time.perf_counter() - t0, floor, best.drift.copy())
 
     def _reject(self, reason: str, T_pred: np.ndarray, t0: float, **info) -> tuple[np.ndarray, RegistrationReport]:
         c = self.cfg

@@ -66,19 +66,22 @@ def test_a_known_joint_bias_is_recovered_and_the_model_placed_in_world(kin):
     placed = np.array([(est.T_world_model @ Mi @ x.T)[:3] for Mi in M])
     truth = np.array([(T @ x.T)[:3] for T in T_true])
     assert np.sqrt(np.mean(np.square(placed - truth))) < 5e-5
-    # without the joints (an older caller) only the constant model is tried, and it is refused
+    # without the joints (an older caller) the joint model is not tried
     corrector.pair_joints = [None] * len(K)
-    assert corrector.anchor(lambda qq: kin.fk(qq, "scanner")) is None
+    est = corrector.anchor(lambda qq: kin.fk(qq, "scanner"))
+    assert est is not None and est.model != "joint" and "joint_residual" not in corrector.anchor_fit
 
 
 def test_perfect_poses_give_no_joint_correction(kin):
     K, M, q, stamps, P = _data(kin, np.zeros(7))
     corrector = _corrector(K, M, q, stamps)
     est = corrector.anchor(lambda qq: kin.fk(qq, "scanner"))
-    assert est is not None and est.model == "constant"          # the joint model explains nothing more
+    assert est is not None and est.model == "placement"         # nothing explains more than P alone
     np.testing.assert_allclose(est.T_world_model, P, atol=1e-4)
+    np.testing.assert_array_equal(est.T_camera_correction, np.eye(4))
     fit = corrector.anchor_fit
     assert fit["joint_residual"] > 0.5 * fit["constant_residual"]
+    assert fit["noise_floor"] > 0.5 * fit["placement_residual"]  # the residual is the frames' own noise
     assert np.all(np.abs(fit["joint_bias"]) < 1e-4)             # b ≈ 0
 
 
@@ -86,5 +89,7 @@ def test_drift_is_not_taken_for_a_joint_bias(kin):
     K, M, q, stamps, _ = _data(kin, np.zeros(7), drift=1.5e-4)   # 1.2 mm over the 8 s
     corrector = _corrector(K, M, q, stamps)
     est = corrector.anchor(lambda qq: kin.fk(qq, "scanner"))
-    assert est is None or est.model != "joint"
-    assert corrector.anchor_fit["drift_residual"] < corrector.anchor_fit["joint_residual"]
+    assert est is not None and est.model == "placement+drift"   # the drift model, not a bias
+    assert corrector.anchor_fit["constant_drift_residual"] < corrector.anchor_fit["joint_residual"]
+    # the kinematic poses fall behind the drifting true ones: v = kinematic − registered = −1.5e-4 m/s
+    np.testing.assert_allclose(est.drift[3:], [-1.5e-4, 0.0, 0.0], atol=2e-5)

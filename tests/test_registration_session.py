@@ -208,6 +208,48 @@ def test_anchor_reports_what_it_cannot_separate_and_refuses_what_it_cannot_expla
     K, M = _anchor_data(40, P, np.linalg.inv(E), rng)
     drift = [make_pose(np.eye(3), np.array([0.0, 0.0, 3e-5 * i])) for i in range(40)]  # grows to 1.2 mm
     corrector.pairs = [(k, d @ m) for k, d, m in zip(K, drift, M)]
-    assert corrector.anchor() is None                     # constant offsets do not explain drift
+    corrector.pair_stamps = [100_000_000 * i for i in range(40)]                        # 0.3 mm/s
+    est = corrector.anchor()                              # the frames' times: a drift model explains it
+    assert est is not None and est.model == "constant+drift" and est.residual < 3e-5
+    # placed by where the first frames agree (the drift's zero): to 20 µm over the frames' 3 cm
+    x = np.array([[u, v, w] for u in (-0.015, 0.015) for v in (-0.015, 0.015) for w in (-0.015, 0.015)])
+    placed = x @ est.T_world_model[:3, :3].T + est.T_world_model[:3, 3]
+    assert np.max(np.linalg.norm(placed - (x @ P[:3, :3].T + P[:3, 3]), axis=1)) < 2e-5
+    wrong = [make_pose(so3_exp(rng.normal(0.0, 0.02, 3)), rng.normal(0.0, 0.001, 3)) for _ in range(40)]
+    corrector.pairs = [(k, w @ m) for k, w, m in zip(K, wrong, M)]                      # ~1 mm apart
+    assert corrector.anchor() is None                     # no model explains registered poses this far off
+    assert corrector.anchor_fit["constant_drift_residual"] > corrector.cfg.anchor_max_residual
+    corrector.pair_stamps = []
     corrector.pairs = list(zip(K, M))[:corrector.cfg.anchor_min_frames - 1]
     assert corrector.anchor() is None                     # too few accepted frames
+
+
+def test_anchor_compares_models_above_the_per_frame_noise_floor():
+    """A hand-eye error under a per-frame jitter as large as the twin's (0.1 mm, 1 mrad): the
+    residuals of every model sit on the jitter's floor, and only the part above it shows that
+    the camera-side residual explains the poses (the placement alone is what stays wrong)."""
+    rng = np.random.default_rng(5)
+    P = make_pose(so3_exp(np.array([0.002, 0.001, -0.003])), np.array([0.0005, 0.0008, -0.0004]))
+    Z = np.linalg.inv(E)
+    K, M = _anchor_data(40, P, Z, rng)
+    jitter = [make_pose(so3_exp(rng.normal(0.0, 1e-3, 3)), rng.normal(0.0, 1e-4, 3)) for _ in K]
+    corrector = PoseCorrector(RegistrationConfig(enabled=True))
+    corrector.pairs = [(k @ j, m) for k, j, m in zip(K, jitter, M)]     # the kinematic poses jitter
+    corrector.pair_stamps = [50_000_000 * i for i in range(len(K))]
+    est = corrector.anchor()
+    fit = corrector.anchor_fit
+    assert est is not None and est.model == "constant"
+    assert est.noise_floor > 0.8 * est.residual                           # the residual is the jitter
+    # compared raw, the residuals look alike: that test alone would refuse Z
+    assert fit["constant_residual"] > corrector.cfg.anchor_camera_ratio * fit["placement_residual"]
+    np.testing.assert_allclose(est.T_camera_correction[:3, 3], Z[:3, 3], atol=1e-4)
+
+
+def test_anchor_model_choice_adds_only_the_terms_that_earn_themselves():
+    from oralscan.runtime.registration import _choose_model
+    r = {"placement": 400e-6, "constant": 390e-6, "placement+drift": 380e-6, "constant+drift": 50e-6}
+    assert _choose_model(r, 20e-6, 0.5, 0.8) == "constant+drift"   # neither term alone, both together
+    assert _choose_model(r, 20e-6, 0.5, None) == "placement"       # no stamps: no drift models
+    r = {"placement": 100e-6, "constant": 20e-6, "placement+drift": 95e-6, "constant+drift": 19e-6}
+    assert _choose_model(r, 10e-6, 0.5, 0.8) == "constant"         # the drift explains nothing more
+    assert _choose_model(r, 95e-6, 0.5, 0.8) == "placement"        # at the noise floor: nothing more
