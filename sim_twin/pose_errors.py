@@ -36,7 +36,6 @@ one :class:`PoseErrorConfig` per episode from ranges, so a policy can see realis
 
 from __future__ import annotations
 
-import time
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -47,12 +46,11 @@ from oralscan.drivers.transforms import make_pose, so3_exp
 from oralscan.runtime.kinematics import Kinematics
 from oralscan.runtime.observation import DepthFrame
 from oralscan.runtime.policy import Policy
-from oralscan.runtime.pose_history import (CapturedPose, CapturePoseResolver, DropCounter, JointHistoryConfig,
-                                           JointSample, JointStateHistory, StampError)
+from oralscan.runtime.pose_history import (CapturedPose, CapturePoseResolver, DropCounter, JointSample,
+                                           JointStateHistory, StampError)
 from oralscan.runtime.registration import AnchorEstimate, PoseCorrector, RegistrationReport
-from oralscan.runtime.session import DecisionGate, ScanSession, SessionConfig, StepRecord
-from oralscan.sim_twin.metrics import episode_metrics, is_success, lower_tail_quantile
-from oralscan.sim_twin.rollout import EpisodeResult, LockstepRollout, RolloutError
+from oralscan.runtime.session import ScanSession, SessionConfig, StepRecord
+from oralscan.sim_twin.rollout import EpisodeResult, LockstepRollout
 
 __all__ = ["PoseErrorConfig", "PoseErrorRandomization", "sample_pose_errors", "push_rest_history", "PoseErrorModel",
            "PoseLog", "PROBE_POINTS", "SurfaceFit", "PerturbedScanSession", "PerturbedRollout", "PerturbedEpisode"]
@@ -116,7 +114,7 @@ def sample_pose_errors(cfg: PoseErrorRandomization, rng: np.random.Generator) ->
     """One episode's errors drawn from ``cfg`` (all zero when ``cfg.enabled`` is false).
 
     The training environment calls this at every episode reset and passes the result to
-    :class:`PerturbedScanSession` (or :meth:`PerturbedRollout.run`)."""
+    :class:`PerturbedScanSession` (or :meth:`PerturbedRollout.run_perturbed`)."""
     if not cfg.enabled:
         return PoseErrorConfig()
     return PoseErrorConfig(
@@ -356,7 +354,8 @@ class PerturbedEpisode:
 
 class PerturbedRollout(LockstepRollout):
     """Lockstep episodes (:class:`~oralscan.sim_twin.rollout.LockstepRollout`) whose session is a
-    :class:`PerturbedScanSession`; the same loop, frames rendered from the true pose."""
+    :class:`PerturbedScanSession`: the same loop (:meth:`LockstepRollout.run_session`), frames
+    rendered from the true pose, the joint history filled back to before the stamp offset."""
 
     def run_perturbed(self, policy: Policy, errors: PoseErrorConfig = PoseErrorConfig(),
                       corrector: PoseCorrector | None = None, seed: int | None = None,
@@ -364,64 +363,8 @@ class PerturbedRollout(LockstepRollout):
         """One episode; ``seed`` (default ``cfg.seed``) seeds the scanner noise and the jitter."""
         cfg = self.cfg
         seed = cfg.seed if seed is None else int(seed)
-        wall0 = time.perf_counter()
-        kin, arm = self.kinematics, self.arm
-        session = PerturbedScanSession(policy, kin, cfg.session, self.T_world_base, errors, corrector, seed)
-        gate = DecisionGate(cfg.gate)
-        history = JointStateHistory(JointHistoryConfig(max_gap=max(0.05, 2.0 * cfg.tick)))
-        rng = np.random.default_rng(seed)
-        self.tracker.reset()
-        hist: list[tuple[float, float, float]] = []
-        fed = [0]
-        camera = [np.eye(4)]
-
-        def success(memory) -> bool:
-            cloud = memory.cloud()
-            new = np.asarray(cloud[fed[0]:], dtype=np.float64)
-            fed[0] = len(cloud)
-            self.tracker.update(new, camera[0])
-            tr = self.tracker
-            hist.append((tr.c_bar, tr.c_teeth, tr.c_adj_gum))
-            return is_success(lower_tail_quantile(tr.tooth_coverage))
-
-        arm.reset(self.q_start)
-        session.reset(cfg.workspace, success, start_ns=0)
-        gate.reset()
-        t, tick_ns = 0, cfg.tick_ns
-        push_rest_history(history, errors, cfg.tick, arm.q, arm.dq)
-        tcp, policy_s, clamped = [], [], 0
-        while not session.done:
-            T_tcp = self.T_world_base @ kin.fk(arm.q, "tcp")
-            while not gate.ready(t, T_tcp, session.target):
-                arm.advance(cfg.tick)
-                t += tick_ns
-                history.push(t, arm.q, arm.dq)
-                T_tcp = self.T_world_base @ kin.fk(arm.q, "tcp")
-            T_sc = self.T_world_base @ kin.fk(arm.q, "scanner")
-            camera[0] = T_sc
-            record = session.step(DepthFrame(t, self.scanner.render(T_sc, rng), self.scanner.K), history)
-            if record is None:      # dropped by the registration: the next tick's frame is used
-                if session.drops.total > session.drops["registration"]:
-                    raise RolloutError(f"lockstep frame at {t} ns dropped: {session.drops.as_dict()}")
-                arm.advance(cfg.tick)
-                t += tick_ns
-                history.push(t, arm.q, arm.dq)
-                continue
-            gate.mark(t)
-            tcp.append(record.T_world_tcp[:3, 3].copy())
-            policy_s.append(record.policy_s)
-            clamped += int(record.clamped_by_box or record.clamped_by_ball)
-            if not session.done:
-                arm.command(record.T_target)
-        h = np.asarray(hist, dtype=np.float64).reshape(-1, 3)
-        recon, anchor = session.reconstruction()
-        metrics = episode_metrics(recon, self.reference, h[:, 0], cfg.session.horizon, cfg.coverage.tau_cov,
-                                  session.termination)
-        result = EpisodeResult(
-            jaw_id=self.jaw.id, policy=policy_name or type(policy).__name__, termination=session.termination,
-            metrics=metrics, c_bar=h[:, 0], c_teeth=h[:, 1], c_adj_gum=h[:, 2], reconstruction=recon,
-            tcp_positions=np.asarray(tcp).reshape(-1, 3), policy_time_s=np.asarray(policy_s),
-            sim_time_s=t * 1e-9, wall_time_s=time.perf_counter() - wall0, ik_failures=arm.ik_failures,
-            clamped_steps=clamped, invalid_actions=session.invalid_actions, contacts=arm.contacts(),
-            tau_cov=cfg.coverage.tau_cov, T_world_jaw=self.T_world_jaw.copy())
+        session = PerturbedScanSession(policy, self.kinematics, cfg.session, self.T_world_base, errors, corrector,
+                                       seed)
+        result, anchor = self.run_session(session, policy_name, seed=seed,
+                                          prefill=lambda h, q, dq: push_rest_history(h, errors, cfg.tick, q, dq))
         return PerturbedEpisode(result, session.log, corrector, anchor)

@@ -56,7 +56,7 @@ import math
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Protocol
+from typing import Callable, Protocol
 
 import numpy as np
 
@@ -66,6 +66,7 @@ from oralscan.runtime.kinematics import Kinematics
 from oralscan.runtime.observation import OBS_SPEC, DepthFrame
 from oralscan.runtime.policy import Policy
 from oralscan.runtime.pose_history import JointHistoryConfig, JointStateHistory
+from oralscan.runtime.registration import AnchorEstimate
 from oralscan.runtime.session import DecisionGate, GateConfig, ScanSession, SessionConfig, StepRecord
 from oralscan.runtime.workspace import WorkspaceConfig
 from oralscan.sim_twin.coverage import CoverageConfig, CoverageTracker
@@ -74,7 +75,7 @@ from oralscan.sim_twin.metrics import EpisodeMetrics, episode_metrics, is_succes
 from oralscan.sim_twin.scanner import SimScanner, SimScannerConfig
 
 __all__ = ["ArmConfig", "RolloutConfig", "RolloutError", "KinematicArm", "MujocoArm", "RolloutObserver",
-           "EpisodeResult", "LockstepRollout", "T_world_jaw_for", "DEFAULT_Q_SEED"]
+           "EpisodeResult", "LockstepRollout", "HistoryPrefill", "T_world_jaw_for", "DEFAULT_Q_SEED"]
 
 DEFAULT_Q_SEED = (0.0, -0.3, 0.0, -2.2, 0.0, 2.0, 0.785)
 """rad, the twin world's rest configuration: the IK seed of the start pose."""
@@ -324,6 +325,11 @@ class EpisodeResult:
         return path
 
 
+HistoryPrefill = Callable[[JointStateHistory, np.ndarray, np.ndarray], None]
+"""Pushes the joint states before a lockstep episode's first frame: (history, q (7,) rad,
+dq (7,) rad/s of the arm at rest at the start pose)."""
+
+
 class LockstepRollout:
     """Lockstep episodes on one jaw (module docstring).
 
@@ -387,10 +393,31 @@ class LockstepRollout:
             seed: int | None = None) -> EpisodeResult:
         """One episode with ``policy`` from the start pose (module docstring); ``seed``
         overrides ``cfg.seed`` (the scanner noise)."""
+        session = ScanSession(policy, self.kinematics, self.cfg.session, self.T_world_base)
+        return self.run_session(session, policy_name, observer, seed)[0]
+
+    def run_session(self, session: ScanSession, policy_name: str | None = None,
+                    observer: RolloutObserver | None = None, seed: int | None = None,
+                    prefill: HistoryPrefill | None = None) -> tuple[EpisodeResult, AnchorEstimate | None]:
+        """One episode driven through ``session`` (a :class:`ScanSession` or a subclass, reset
+        here), from the start pose; what :meth:`run` does with its own plain session.
+
+        Args:
+            session: the session (its policy decides; a corrector, if it has one, registers).
+            policy_name: the name in the result (default: the policy's class name).
+            observer: sees every tick and decision.
+            seed: overrides ``cfg.seed`` (the scanner noise).
+            prefill: pushes the joint states before the first frame into the history, given the
+                start joints and velocities (7,) (default: one sample at t = 0).
+
+        Returns:
+            (the episode, the anchor :meth:`ScanSession.reconstruction` applied to the
+            reconstruction, or None). A frame the session's registration drops is replaced by
+            the next tick's; any other drop raises :class:`RolloutError`.
+        """
         cfg = self.cfg
         wall0 = time.perf_counter()
         kin, arm = self.kinematics, self.arm
-        session = ScanSession(policy, kin, cfg.session, self.T_world_base)
         gate = DecisionGate(cfg.gate)
         history = JointStateHistory(JointHistoryConfig(max_gap=max(0.05, 2.0 * cfg.tick)))
         rng = np.random.default_rng(cfg.seed if seed is None else int(seed))
@@ -408,12 +435,23 @@ class LockstepRollout:
             hist.append((tr.c_bar, tr.c_teeth, tr.c_adj_gum))
             return is_success(lower_tail_quantile(tr.tooth_coverage))
 
+        def tick(t_ns: int) -> int:
+            arm.advance(cfg.tick)
+            t_ns += tick_ns
+            history.push(t_ns, arm.q, arm.dq)
+            if observer is not None:
+                observer.on_tick(t_ns, arm.q, arm.dq)
+            return t_ns
+
         arm.reset(self.q_start)
         session.reset(cfg.workspace, success)
         gate.reset()
         t = 0
         tick_ns = cfg.tick_ns
-        history.push(t, arm.q, arm.dq)
+        if prefill is None:
+            history.push(t, arm.q, arm.dq)
+        else:
+            prefill(history, arm.q, arm.dq)
         if observer is not None:
             observer.on_tick(t, arm.q, arm.dq)
         tcp, policy_s, clamped = [], [], 0
@@ -421,18 +459,17 @@ class LockstepRollout:
         while not session.done:
             T_tcp = self.T_world_base @ kin.fk(arm.q, "tcp")
             while not gate.ready(t, T_tcp, session.target):
-                arm.advance(cfg.tick)
-                t += tick_ns
-                history.push(t, arm.q, arm.dq)
-                if observer is not None:
-                    observer.on_tick(t, arm.q, arm.dq)
+                t = tick(t)
                 T_tcp = self.T_world_base @ kin.fk(arm.q, "tcp")
             T_sc = self.T_world_base @ kin.fk(arm.q, "scanner")
             camera[0] = T_sc
             frame = DepthFrame(t, self.scanner.render(T_sc, rng), K)
             record = session.step(frame, history)
-            if record is None:      # cannot happen in lockstep (stamp = a pushed joint sample)
-                raise RolloutError(f"lockstep frame at {t} ns dropped: {session.drops.as_dict()}")
+            if record is None:      # only the registration drops in lockstep (stamp = a pushed sample)
+                if session.drops.total > session.drops["registration"]:
+                    raise RolloutError(f"lockstep frame at {t} ns dropped: {session.drops.as_dict()}")
+                t = tick(t)          # the next tick's frame is used
+                continue
             gate.mark(t)
             tcp.append(record.T_world_tcp[:3, 3].copy())
             policy_s.append(record.policy_s)
@@ -442,13 +479,13 @@ class LockstepRollout:
             if not session.done:
                 arm.command(record.T_target)
         h = np.asarray(hist, dtype=np.float64).reshape(-1, 3)
-        recon = np.array(session.memory.cloud(), dtype=np.float32)
+        recon, anchor = session.reconstruction()
         metrics = episode_metrics(recon, self.reference, h[:, 0], cfg.session.horizon, cfg.coverage.tau_cov,
                                   session.termination)
         return EpisodeResult(
-            jaw_id=self.jaw.id, policy=policy_name or type(policy).__name__, termination=session.termination,
+            jaw_id=self.jaw.id, policy=policy_name or type(session.policy).__name__, termination=session.termination,
             metrics=metrics, c_bar=h[:, 0], c_teeth=h[:, 1], c_adj_gum=h[:, 2], reconstruction=recon,
             tcp_positions=np.asarray(tcp).reshape(-1, 3), policy_time_s=np.asarray(policy_s),
             sim_time_s=t * 1e-9, wall_time_s=time.perf_counter() - wall0, ik_failures=arm.ik_failures,
             clamped_steps=clamped, invalid_actions=session.invalid_actions, contacts=arm.contacts(),
-            tau_cov=cfg.coverage.tau_cov, T_world_jaw=self.T_world_jaw.copy())
+            tau_cov=cfg.coverage.tau_cov, T_world_jaw=self.T_world_jaw.copy()), anchor
