@@ -476,6 +476,36 @@ def test_latched_fault_is_cleared_only_by_reset(rig):
     rig.assert_recorded("reset", mark[0])
 
 
+def test_a_start_is_refused_while_the_last_reconstruction_is_published(rig, monkeypatch):
+    """start_scan runs on the control loop and must never wait: while the last scan's
+    reconstruction thread still runs (held here on an event), a start is refused and said so,
+    and the runtime stays idle; once the reconstruction is published, a start goes through."""
+    session = rig.service.session
+    real = session.reconstruction
+    release = threading.Event()
+
+    def held():
+        release.wait(30.0)
+        return real()
+    monkeypatch.setattr(session, "reconstruction", held)
+    try:
+        rig.to_scanning()
+        rig.query(KEYS.scan_stop)
+        wait_for(lambda: rig.status()["state"] == "idle", 30.0, "retracted to idle")
+        assert rig.service._final_cloud.is_alive()
+        mark = rig.mark()
+        rig.query(KEYS.scan_start, "{}")
+        wait_for(lambda: any("still being published" in e[3] for e in rig.events_since(mark)), 5.0,
+                 lambda: f"the refusal (events {rig.events_since(mark)})")
+        assert rig.status()["state"] == "idle"
+    finally:
+        release.set()
+    wait_for(lambda: not rig.service._final_cloud.is_alive(), 10.0, "the reconstruction published")
+    rig.query(KEYS.scan_start, "{}")
+    wait_for(lambda: rig.status()["state"] in ("approach", "scanning"), 10.0, "started after it")
+    rig.to_idle()
+
+
 def test_each_scan_is_recorded_in_a_file_of_its_own(rig):
     """Serve mode: the first scan is in scan.mcap, each later one in scan-NNNN.mcap, which
     begins with that scan's scan/start; the file before it is finalized (summary written)."""
