@@ -9,9 +9,12 @@ Usage::
         --out /tmp/reg_table                                          # the results table (defaults)
     .venv/bin/python benchmarks/bench_registration.py --table --jaws 2 \
         --conditions "joint bias,drift"                               # some rows (perfect always)
+    .venv/bin/python benchmarks/bench_registration.py --table --jaws 10 --jaw-set train \
+        --reg '{"min_update": 3e-05}'                                 # tuning jaws, another setting
 
 Every episode is a lockstep rollout (:class:`~oralscan.sim_twin.pose_errors.PerturbedRollout`)
-of the fixed scripted dense sweep on a held-out jaw (generator seeds 10000…), scanner-noise and
+of the fixed scripted dense sweep on a held-out jaw (generator seeds 10000…; ``--jaw-set train``: the
+training jaws 0…, where the registration defaults were tuned), scanner-noise and
 jitter seed 0. Per injected error it runs: perfect poses, the error without correction, the error
 with correction; plus perfect poses with correction (the "never worse by more than 2 %" check).
 Reported per condition (mean over jaws): the appendix CD and Avg. Cov. in world; the same after a
@@ -45,7 +48,7 @@ from oralscan.policy_models.baselines import DenseSweepPolicy
 from oralscan.runtime.registration import PoseCorrector, RegistrationConfig, depth_points
 from oralscan.runtime.session import SessionConfig
 from oralscan.sim_twin.coverage import CoverageConfig
-from oralscan.sim_twin.jaws import HELD_OUT_SEEDS, generate_jaw
+from oralscan.sim_twin.jaws import HELD_OUT_SEEDS, TRAIN_SEEDS, generate_jaw
 from oralscan.sim_twin.metrics import episode_metrics
 from oralscan.sim_twin.pose_errors import PerturbedRollout, PoseErrorConfig, SurfaceFit
 from oralscan.sim_twin.rollout import RolloutConfig
@@ -271,7 +274,10 @@ def replay(seed: int, baseline: Path, reps: int) -> str:
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--table", action="store_true", help="run every error condition (default: cost only)")
-    ap.add_argument("--jaws", type=int, default=1, help="held-out jaws (first N of 10)")
+    ap.add_argument("--jaws", type=int, default=1, help="jaws (the first N of the set)")
+    ap.add_argument("--jaw-set", choices=("held-out", "train"), default="held-out",
+                    help="held-out jaws (seeds 10000…, the table) or training jaws (seeds 0…, where the "
+                         "registration defaults were tuned)")
     ap.add_argument("--jobs", type=int, default=1, help="worker processes")
     ap.add_argument("--reg", default="{}", help="RegistrationConfig overrides as JSON")
     ap.add_argument("--out", type=Path, default=None, help="folder for rows.json and table.md")
@@ -283,7 +289,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--replay", type=int, default=3, help="replays of the recorded inputs for --baseline")
     a = ap.parse_args(argv)
     overrides = json.loads(a.reg)
-    seeds = HELD_OUT_SEEDS[:a.jaws]
+    seeds = (HELD_OUT_SEEDS if a.jaw_set == "held-out" else TRAIN_SEEDS)[:a.jaws]
     if a.table:
         conds = [("perfect", False), ("perfect", True)] + [(n, c) for n in ERRORS for c in (False, True)]
         if a.conditions is not None:
