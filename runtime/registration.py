@@ -865,16 +865,16 @@ class PoseCorrector:
 
         model = _choose_model({k: f.residual for k, f in fits.items()}, floor, c.anchor_camera_ratio,
                               None if tau is None else c.anchor_drift_ratio)
+        joint = None
         if c.anchor_joint_bias and fk is not None and joints and all(q is not None for q in joints):
-            fit = fits["joint"] = _solve_anchor(K, M, c, q=np.array(joints), fk=fk)
+            joint = fits["joint"] = _solve_anchor(K, M, c, q=np.array(joints), fk=fk)
             vs_drift = math.inf if tau is None else fits["constant+drift"].residual
-            if (fit.residual <= c.anchor_joint_max_residual
-                    and fit.residual <= c.anchor_joint_max_ratio * fits["constant"].residual
-                    and fit.residual <= c.anchor_joint_vs_drift * vs_drift and fit.snr >= c.anchor_joint_min_snr):
+            if (joint.residual <= c.anchor_joint_max_residual
+                    and joint.residual <= c.anchor_joint_max_ratio * fits["constant"].residual
+                    and joint.residual <= c.anchor_joint_vs_drift * vs_drift and joint.snr >= c.anchor_joint_min_snr):
                 model = "joint"
         self.anchor_fit = dict(model=model, n_frames=len(pick), noise_floor=floor,
                                **{f"{k.replace('+', '_')}_residual": f.residual for k, f in fits.items()})
-        joint = fits.get("joint")
         if joint is not None:
             self.anchor_fit.update(joint_snr=joint.snr, joint_bias=joint.joint_bias.copy(),
                                    joint_bias_sd=joint.joint_bias_sd.copy())
