@@ -21,7 +21,8 @@ Reported per condition (mean over jaws): the appendix CD and Avg. Cov. in world;
 best rigid fit of the reconstruction onto the true jaw surface (shape); trueness = the mean
 distance from the reconstruction's points to the true surface (raw / after the fit); the
 integration-pose surface
-error (RMS displacement of the field of view at 11.5 mm, median over frames). Cost: wall time of
+error (RMS displacement of the field of view at 11.5 mm, median over frames). Rows with a joint-1
+bias also give the most any correction can remove in world (:func:`joint1_turned_cd`). Cost: wall time of
 each ``PoseCorrector.correct`` call (median, p95; budget 50 ms per frame), and how late 1 ms
 timer sleeps on the main thread wake while a worker thread registers (the control loop's view).
 ``--baseline FILE`` also replays the cost episode's ``correct()`` inputs (frame points, kinematic
@@ -44,12 +45,13 @@ from pathlib import Path
 
 import numpy as np
 
+from oralscan.drivers.transforms import make_pose, so3_exp
 from oralscan.policy_models.baselines import DenseSweepPolicy
 from oralscan.runtime.registration import PoseCorrector, RegistrationConfig, depth_points
 from oralscan.runtime.session import SessionConfig
 from oralscan.sim_twin.coverage import CoverageConfig
 from oralscan.sim_twin.jaws import HELD_OUT_SEEDS, TRAIN_SEEDS, generate_jaw
-from oralscan.sim_twin.metrics import episode_metrics
+from oralscan.sim_twin.metrics import chamfer_distance, episode_metrics
 from oralscan.sim_twin.pose_errors import PerturbedRollout, PoseErrorConfig, SurfaceFit
 from oralscan.sim_twin.rollout import RolloutConfig
 
@@ -75,6 +77,9 @@ ERRORS: dict[str, PoseErrorConfig] = {
 """The injected errors of the table (each a typical post-calibration magnitude). "joints 2–7" is
 the joint bias without its joint-1 part, which no scan can observe (a rigid turn about the base
 axis): it shows how much of the observable part the scan-end joint-bias anchor removes."""
+
+_JOINT1_BIASES = sorted({e.joint_bias[0] for e in ERRORS.values() if e.joint_bias[0] != 0.0})
+"""rad, the joint-1 biases of the table's errors: the part of a joint bias no correction can see."""
 
 _ROLLOUT: dict[int, PerturbedRollout] = {}
 
@@ -102,7 +107,11 @@ def run_condition(task: tuple[int, str, bool, dict]) -> dict:
     fitted, _ = surface.fit(recon)
     ma = episode_metrics(fitted, ro.reference, [m.avg_coverage], m.horizon, ro.cfg.coverage.tau_cov)
     surf = ep.log.surface_errors("used")
+    turned = {}
+    if name == "perfect" and not corrected:
+        turned = {str(b): joint1_turned_cd(ro, recon, b) for b in _JOINT1_BIASES}
     return dict(jaw=seed, error=name, corrected=corrected, cd=m.chamfer, cov=m.avg_coverage,
+                cd_joint1_turned=turned,
                 cd_aligned=ma.chamfer, cov_aligned=ma.avg_coverage,
                 trueness=float(surface.distances(recon).mean()),
                 trueness_fitted=float(surface.distances(fitted).mean()),
@@ -123,6 +132,19 @@ def run_condition(task: tuple[int, str, bool, dict]) -> dict:
                 skipped=int(sum(not r.integrate for r in ep.log.reports)) if corrector else 0,
                 rejected=dict(corrector.rejected) if corrector else {},
                 times=[r.elapsed_s for r in ep.log.reports] if corrector else [])
+
+
+def joint1_turned_cd(ro: PerturbedRollout, reconstruction: np.ndarray, bias: float) -> float:
+    """m, the world CD of a perfect-pose ``reconstruction`` (N, 3) m turned the way a joint-1
+    encoder bias ``bias`` (rad) turns every kinematic pose: about the base's z axis (joint 1's
+    axis), ``T_world_base · Exp(bias ẑ) · T_world_base⁻¹``. Registration and the scan-end anchor
+    see only what differs between frames, and this turn is the same for all of them, so no
+    correction that uses the scan and the kinematics gets below it: (CD_kinematic − this) /
+    (CD_kinematic − CD_perfect) bounds the share of a joint-bias row's degradation it can remove."""
+    Tb = ro.T_world_base
+    T = Tb @ make_pose(so3_exp(np.array([0.0, 0.0, bias])), np.zeros(3)) @ np.linalg.inv(Tb)
+    cloud = np.asarray(reconstruction, dtype=np.float64) @ T[:3, :3].T + T[:3, 3]
+    return chamfer_distance(cloud, ro.reference.points)
 
 
 def _mean(rows: list[dict], key: str) -> float:
@@ -162,6 +184,11 @@ def table(rows: list[dict]) -> str:
             for key, base in (("cd", p_cd), ("cd_aligned", p_cda)):
                 deg = _mean(raw, key) - base
                 fr.append(f"{100 * (_mean(raw, key) - _mean(cor, key)) / deg:.0f} %" if abs(deg) > 1e-7 else "n/a (no degradation)")
+            b1 = ERRORS[name].joint_bias[0]
+            if b1 != 0.0 and all(str(b1) in r["cd_joint1_turned"] for r in perfect):
+                turned = float(np.mean([r["cd_joint1_turned"][str(b1)] for r in perfect]))
+                reach = 100 * (_mean(raw, "cd") - turned) / (_mean(raw, "cd") - p_cd)
+                fr[0] += f" (≤ {reach:.0f} % reachable: the joint-1 turn, {turned * 1e3:.4f} mm)"
             row(name, "corrected", cor, " / ".join(fr))
     return "\n".join(lines)
 
