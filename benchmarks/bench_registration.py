@@ -107,9 +107,7 @@ def run_condition(task: tuple[int, str, bool, dict]) -> dict:
     fitted, _ = surface.fit(recon)
     ma = episode_metrics(fitted, ro.reference, [m.avg_coverage], m.horizon, ro.cfg.coverage.tau_cov)
     surf = ep.log.surface_errors("used")
-    turned = {}
-    if name == "perfect" and not corrected:
-        turned = {str(b): joint1_turned_cd(ro, recon, b) for b in _JOINT1_BIASES}
+    turned = {str(b): joint1_turned_cd(ro, recon, b) for b in _JOINT1_BIASES} if name == "perfect" and not corrected else {}
     return dict(jaw=seed, error=name, corrected=corrected, cd=m.chamfer, cov=m.avg_coverage,
                 cd_joint1_turned=turned,
                 cd_aligned=ma.chamfer, cov_aligned=ma.avg_coverage,
@@ -185,7 +183,7 @@ def table(rows: list[dict]) -> str:
                 deg = _mean(raw, key) - base
                 fr.append(f"{100 * (_mean(raw, key) - _mean(cor, key)) / deg:.0f} %" if abs(deg) > 1e-7 else "n/a (no degradation)")
             b1 = ERRORS[name].joint_bias[0]
-            if b1 != 0.0 and all(str(b1) in r["cd_joint1_turned"] for r in perfect):
+            if b1 != 0.0:                          # every perfect row holds each of _JOINT1_BIASES
                 turned = float(np.mean([r["cd_joint1_turned"][str(b1)] for r in perfect]))
                 reach = 100 * (_mean(raw, "cd") - turned) / (_mean(raw, "cd") - p_cd)
                 fr[0] += f" (≤ {reach:.0f} % reachable: the joint-1 turn, {turned * 1e3:.4f} mm)"
