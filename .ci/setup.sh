@@ -33,6 +33,8 @@ if ! .venv/bin/python -c 'import torch' 2>/dev/null; then
   echo "[setup] installing torch 2.13.0 (CPU)"
   .venv/bin/pip install -q torch==2.13.0
 fi
+echo "[setup] $(grep -vc '^#' constraints.txt) pinned versions from constraints.txt"
 echo "[setup] installing oralscan and its dependencies"
-.venv/bin/pip install -q -e '.[test]'
+# constraints.txt pins every package to the version the suite was tested with (reproducible installs).
+.venv/bin/pip install -q -c constraints.txt -e '.[test]'
 echo "[setup] done: $(.venv/bin/python -c 'import oralscan.runtime, sys; print("oralscan ready on Python", sys.version.split()[0])')"

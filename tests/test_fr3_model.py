@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import xml.etree.ElementTree as ET
 
 import mujoco
 import numpy as np
@@ -22,8 +23,27 @@ def models():
     return pm, mm
 
 
+def _assert_same_xml(a: ET.Element, b: ET.Element, path: str = "") -> None:
+    """Same tags, attributes and structure; numbers compared numerically (rel 1e-9), not as text,
+    so a last-digit difference between numpy/pinocchio builds is not a different description."""
+    here = f"{path}/{a.tag}[{a.get('name', '')}]"
+    assert a.tag == b.tag and set(a.attrib) == set(b.attrib), here
+    for key, va in a.attrib.items():
+        vb = b.attrib[key]
+        try:
+            na, nb = [float(x) for x in va.split()], [float(x) for x in vb.split()]
+        except ValueError:
+            assert va == vb, f"{here}@{key}: {va!r} != {vb!r}"
+            continue
+        assert na == pytest.approx(nb, rel=1e-9, abs=1e-12), f"{here}@{key}: {va!r} != {vb!r}"
+    assert len(a) == len(b), here
+    for ca, cb in zip(a, b):
+        _assert_same_xml(ca, cb, here)
+
+
 def test_shipped_urdf_is_the_rendering_of_the_shipped_mount():
-    assert d.URDF_PATH.read_text() == d.render_urdf(d.load_mount(d.MOUNT_PATH))
+    _assert_same_xml(ET.fromstring(d.URDF_PATH.read_text()),
+                     ET.fromstring(d.render_urdf(d.load_mount(d.MOUNT_PATH))))
     assert d.load_mount(d.MOUNT_PATH) == d.ScannerMountConfig()
 
 

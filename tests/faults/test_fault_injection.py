@@ -138,8 +138,12 @@ def test_scanner_driver_killed_faults(bench):
 def test_hanging_policy_stalls_the_worker_and_faults(bench):
     """The policy blocks (the worker thread stalls): perception_stalled after step_timeout_s."""
     T = _node("test_hanging_policy_stalls_the_worker_and_faults")
-    run = bench.scanning_run("policy_hang", fault_policy="hang:3", steps=3)
+    # The hang starts at decision 7, well after the 3 decisions that show the scan is going, so a
+    # loaded machine's slow start cannot race it; the deadline counts from the last decision
+    # taken before the hang.
+    run = bench.scanning_run("policy_hang", fault_policy="hang:6", steps=3)
     try:
+        wait_until(lambda: run.rt.proc.poll() is not None or bool(run.monitor.faults()), 60.0)
         t = run.monitor.steps[-1][0]
         run.observe("policy hangs (worker thread stalled)", t, 30.0, expected="FAULT (external_fault: perception_stalled)",
                     rules=("external_fault",), deadline_ms=STEP_TIMEOUT_MS + GATE_MAX_MS + FRAME_TO_POLICY_MS,
