@@ -241,11 +241,12 @@ class ScanEnv:
         m = mem.binary() if self.cfg.memory_encoding == "binary" else mem.onehot()
         return np.array(m, dtype=np.float32), np.asarray(self.record.proprio, dtype=np.float32)
 
-    def _terms(self, x_prev: np.ndarray, x_now: np.ndarray) -> dict[str, float]:
+    def _terms(self, x_prev: np.ndarray, x_now: np.ndarray, early_exit: bool = False) -> dict[str, float]:
         tr = self.ro.tracker
         snap = snapshot(tr, x_prev, x_now)
         terms = self.reward.step(snap, x_prev, x_now, self.cfg.rollout.workspace.centre_array, self.session.steps,
-                                 self.cfg.rollout.session.horizon, self.curriculum.current.tau_global)
+                                 self.cfg.rollout.session.horizon, self.curriculum.current.tau_global,
+                                 early_exit=early_exit)
         self.ep_return += terms["total"]
         for k in TERMS:
             self.ep_terms[k] += terms[k]
@@ -260,7 +261,6 @@ class ScanEnv:
         self.ro.arm.command(T_target)
         self.record = self._decide(T_target)
         x_now = self.record.T_world_tcp[:3, 3]
-        terms = self._terms(x_prev, x_now)
         tr = self.ro.tracker
         cur = self.curriculum.current
         if self.latched_at is None and self.curriculum.satisfied(tr.c_bar, tr.c_teeth,
@@ -269,6 +269,7 @@ class ScanEnv:
         termination = self.session.termination
         if self.latched_at is not None and self.session.steps - self.latched_at >= cur.refine_steps:
             termination = "success"
+        terms = self._terms(x_prev, x_now, early_exit=termination == "far" and self.latched_at is None)
         memory, proprio = self._obs()
         info = {"c_bar": tr.c_bar, "termination": termination}
         done = termination is not None

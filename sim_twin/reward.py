@@ -19,7 +19,16 @@ equity group (``r_eq``)
     ``side_buccal`` / ``side_lingual`` λ·[μ_t − μ_{t−1}]₊, μ = min_k of the side coverage.
 safety group (``r_safe``)
     ``near`` −λ_near·β_near·clip((d_t − d_start)/(d_full − d_start), 0, 1), d_t the distance to
-    the nearest tooth surface; ``out`` −λ_out·β_out when ‖x_t − x_centre‖ > d_out.
+    the nearest tooth surface; ``out`` −λ_out·β_out when ‖x_t − x_centre‖ > d_out;
+    ``early_exit`` (not in the paper, see below) on the decision that ends the episode early.
+
+Early exit. With the paper's terms alone, leaving pays: a scan that drives away ends on "far"
+after a few decisions with one ``out`` penalty (returns −44 to −99 measured), while staying
+collects ``stagnation`` (−2 per decision without progress), ``step`` and ``near`` for the rest of
+the horizon (−270 to −420 for every non-expert behaviour). So an early termination (``far``) is
+charged, for every decision it skips up to the horizon, the most that staying could have lost on
+that decision: λ_cov·β_stag + λ_near·β_near + λ_step·m/T (:meth:`RewardFunction.exit_charge`).
+Leaving then never beats holding still, whatever the jaw; scanning beats both.
 efficiency group (``r_eff``)
     ``motion`` −λ_motion·‖x_t − x_{t−1}‖ (m); ``step`` −λ_step·n_t / T.
 
@@ -50,7 +59,7 @@ __all__ = ["RewardConfig", "CoverageSnapshot", "RewardFunction", "snapshot", "TE
 TERM_GROUPS: dict[str, tuple[str, ...]] = {
     "coverage": ("coverage_progress", "stagnation", "tooth_hit", "tooth_milestone", "global_completion"),
     "equity": ("focus", "frontier", "region", "departure", "side_buccal", "side_lingual"),
-    "safety": ("near", "out"),
+    "safety": ("near", "out", "early_exit"),
     "efficiency": ("motion", "step"),
 }
 """The reward groups of the paper and their terms (the ablation switches act on groups)."""
@@ -98,6 +107,8 @@ class RewardConfig:
     lambda_out: float = param(1.0, lo=0.0, hi=1e4, doc="scanpoint-out coefficient λ_out")
     beta_out: float = param(50.0, lo=0.0, hi=1e5, doc="raw scanpoint-out penalty β_out")
     d_out: float = param(0.08, lo=0.0, hi=1.0, unit="m", doc="scanpoint-out radius about the dental centre")
+    exit_charge: bool = param(True, doc="charge an early (far) termination the most staying could lose on "
+                                        "each skipped decision (off: the paper's terms only)")
     # efficiency
     lambda_motion: float = param(0.1, lo=0.0, hi=1e4, unit="1/m", doc="motion coefficient λ_motion")
     lambda_step: float = param(0.4, lo=0.0, hi=1e4, doc="step coefficient λ_step")
@@ -239,9 +250,24 @@ class RewardFunction:
         return (self.cfg.region_w_low * float(np.quantile(u, self.cfg.region_percentile))
                 + self.cfg.region_w_mean * float(u.mean()))
 
+    def exit_charge(self, n: int, horizon: int) -> float:
+        """The (≥ 0) charge of an episode that ends early at decision ``n`` of ``horizon``.
+
+        Σ over the skipped decisions m = n+1 … T of the largest loss staying could take on one
+        decision: stagnation λ_cov·β_stag (coverage group), the full working-distance penalty
+        λ_near·β_near (safety group) and the step term λ_step·m/T (efficiency group)."""
+        cfg = self.cfg
+        skipped = max(0, int(horizon) - int(n))
+        if not cfg.exit_charge or skipped == 0:
+            return 0.0
+        per_step = (cfg.lambda_cov * cfg.beta_stag if cfg.coverage else 0.0) \
+            + (cfg.lambda_near * cfg.beta_near if cfg.safety else 0.0)
+        steps_sum = (horizon * (horizon + 1) - n * (n + 1)) / 2.0     # Σ m for m = n+1 … T
+        return per_step * skipped + (cfg.lambda_step * steps_sum / horizon if cfg.efficiency else 0.0)
+
     # ---------------------------------------------------------------- step
     def step(self, snap: CoverageSnapshot, x_prev: np.ndarray, x_now: np.ndarray, centre: np.ndarray,
-             n: int, horizon: int, tau_global: float) -> dict[str, float]:
+             n: int, horizon: int, tau_global: float, early_exit: bool = False) -> dict[str, float]:
         """All terms of decision ``n`` (1-based) of ``horizon``.
 
         Args:
@@ -250,6 +276,8 @@ class RewardFunction:
             centre: (3,) m the dental target centre in world.
             n, horizon: the episode step n_t and the horizon T.
             tau_global: the curriculum stage's global-coverage threshold τ_g.
+            early_exit: this decision ends the episode before the horizon with no success
+                (``far``): ``early_exit`` = −:meth:`exit_charge`.
 
         Returns:
             {term: value} for every name in :data:`TERMS` (0 for switched-off groups) and
@@ -309,6 +337,8 @@ class RewardFunction:
         r["near"] = -cfg.lambda_near * cfg.beta_near * float(np.clip(frac, 0.0, 1.0))
         if np.linalg.norm(x_now - np.asarray(centre, dtype=np.float64)) > cfg.d_out:
             r["out"] = -cfg.lambda_out * cfg.beta_out
+        if early_exit:
+            r["early_exit"] = -self.exit_charge(n, horizon)
 
         # efficiency
         r["motion"] = -cfg.lambda_motion * float(np.linalg.norm(x_now - x_prev))
