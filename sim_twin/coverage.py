@@ -99,6 +99,8 @@ class CoverageTracker:
         self._grp_side = np.where(gum, 3 * K, ti * 3 + side_code)
         self._tot_teeth = np.bincount(self._grp_tooth, minlength=K + 1)
         self._tot_owner = np.bincount(ti, minlength=K)
+        # FDI -> (rows, reduceat starts, non-empty rows, neighbour indices): that tooth's CSR rows
+        self._tooth_rows: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]] = {}
         self._tot_region = np.bincount(self._grp_region, minlength=K * J + 1)[:K * J].reshape(K, J)
         self._tot_side = np.bincount(self._grp_side, minlength=3 * K + 1)[:3 * K].reshape(K, 3)
         self.reset()
@@ -272,7 +274,10 @@ class CoverageTracker:
 
     def frontier_mask(self, tooth: int | None = None) -> np.ndarray:
         """(S,) bool: uncovered samples with a covered neighbour of the same owner tooth
-        (``reference.neighbours``), optionally only those owned by FDI ``tooth``."""
+        (``reference.neighbours``), optionally only those owned by FDI ``tooth`` (then only that
+        tooth's samples are examined: the reward asks for it every decision)."""
+        if tooth is not None:
+            return self._tooth_frontier(int(tooth))
         indptr, indices = self.reference.neighbours
         cov = self._covered[indices].astype(np.int8)
         has = np.zeros(self.reference.size, dtype=bool)
@@ -280,7 +285,21 @@ class CoverageTracker:
         if len(indices):
             red = np.maximum.reduceat(cov, indptr[:-1][nonempty])
             has[nonempty] = red > 0
-        mask = has & ~self._covered
-        if tooth is not None:
-            mask &= self.reference.tooth == int(tooth)
+        return has & ~self._covered
+
+    def _tooth_frontier(self, tooth: int) -> np.ndarray:
+        """:meth:`frontier_mask` of FDI ``tooth`` from that tooth's rows of the neighbour CSR."""
+        if tooth not in self._tooth_rows:
+            indptr, indices = self.reference.neighbours
+            rows = np.flatnonzero(self.reference.tooth == tooth)
+            counts = indptr[rows + 1] - indptr[rows]
+            starts = np.concatenate([[0], np.cumsum(counts)[:-1]]).astype(np.int64)
+            flat = np.repeat(indptr[rows] - starts, counts) + np.arange(int(counts.sum()))
+            self._tooth_rows[tooth] = (rows, starts[counts > 0], counts > 0, indices[flat])
+        rows, starts, nonempty, nbr = self._tooth_rows[tooth]
+        mask = np.zeros(self.reference.size, dtype=bool)
+        if len(nbr):
+            has = np.zeros(len(rows), dtype=bool)
+            has[nonempty] = np.maximum.reduceat(self._covered[nbr].astype(np.int8), starts) > 0
+            mask[rows] = has & ~self._covered[rows]
         return mask

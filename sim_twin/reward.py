@@ -46,9 +46,11 @@ cases by hand.
 from __future__ import annotations
 
 import math
+import weakref
 from dataclasses import dataclass
 
 import numpy as np
+import open3d as o3d
 
 from oralscan.drivers.config import ConfigError, param
 from oralscan.sim_twin.coverage import CoverageTracker
@@ -162,13 +164,31 @@ class CoverageSnapshot:
         return int(np.argmin(self.tooth_dist))
 
 
+_TOOTH_TREES: "weakref.WeakKeyDictionary[object, list[o3d.geometry.KDTreeFlann | None]]" = \
+    weakref.WeakKeyDictionary()
+"""Per reference surface: one k-d tree over each tooth's surface samples (None: no samples)."""
+
+
+def _tooth_trees(ref) -> list[o3d.geometry.KDTreeFlann | None]:
+    trees = _TOOTH_TREES.get(ref)
+    if trees is None:
+        trees = []
+        for k in range(ref.num_teeth):
+            pts = ref.points[(ref.tooth_index == k) & ~ref.is_gum]
+            trees.append(o3d.geometry.KDTreeFlann(o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts)))
+                         if len(pts) else None)
+        _TOOTH_TREES[ref] = trees
+    return trees
+
+
 def tooth_distances(tracker: CoverageTracker, x: np.ndarray) -> np.ndarray:
-    """(K,) m distance from ``x`` (3,) to each tooth's surface samples (gum excluded)."""
-    ref = tracker.reference
-    teeth = ~ref.is_gum
-    d = np.linalg.norm(ref.points[teeth] - np.asarray(x, dtype=np.float64), axis=1)
-    out = np.full(ref.num_teeth, np.inf)
-    np.minimum.at(out, ref.tooth_index[teeth], d)
+    """(K,) m distance from ``x`` (3,) to each tooth's surface samples (gum excluded; inf for a
+    tooth with none). Exact nearest-sample distances, from a k-d tree per tooth."""
+    q = np.asarray(x, dtype=np.float64).reshape(3)
+    out = np.full(tracker.reference.num_teeth, np.inf)
+    for k, tree in enumerate(_tooth_trees(tracker.reference)):
+        if tree is not None:
+            out[k] = math.sqrt(tree.search_knn_vector_3d(q, 1)[2][0])
     return out
 
 
