@@ -29,7 +29,8 @@ from oralscan.runtime.memory import TriStateMemory
 from oralscan.runtime.observation import DepthFrame, build_proprio
 from oralscan.runtime.policy import OnnxPolicy, OnnxPolicyConfig
 from oralscan.runtime.pose_history import JointStateHistory
-from oralscan.runtime.session import ScanSession, SessionConfig, so3_exp
+from oralscan.drivers.transforms import so3_exp
+from oralscan.runtime.session import ScanSession, SessionConfig
 from oralscan.runtime.workspace import WorkspaceConfig
 from oralscan.sim_twin.jaws.generator import generate_jaw
 from oralscan.sim_twin.scanner import SimScanner, SimScannerConfig

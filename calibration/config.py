@@ -22,7 +22,7 @@ import numpy as np
 import open3d as o3d
 
 from oralscan.drivers.config import ConfigError, load_toml, param
-from oralscan.drivers.transforms import make_pose, matrix_from_quat
+from oralscan.drivers.transforms import make_pose, matrix_from_quat_wxyz
 
 from .collect import CollectConfig
 from .handeye import METHODS, HandEyeConfig
@@ -59,7 +59,7 @@ class PhantomConfig:
     @property
     def T_base_phantom(self) -> np.ndarray:
         """(4, 4) the phantom's pose in base, m."""
-        return make_pose(matrix_from_quat(np.array(self.quaternion_wxyz)), np.array(self.position))
+        return make_pose(matrix_from_quat_wxyz(np.array(self.quaternion_wxyz)), np.array(self.position))
 
 
 @dataclass(frozen=True)

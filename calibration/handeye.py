@@ -38,15 +38,15 @@ from typing import Sequence
 import numpy as np
 
 from oralscan.drivers.config import param
-from oralscan.drivers.transforms import (invert_pose, make_pose, matrix_from_quat, pose_error,
-                                         quat_from_matrix, rotation_angle, skew, so3_exp, so3_log)
+from oralscan.drivers.transforms import (invert_pose, make_pose, matrix_from_quat_wxyz, pose_error,
+                                         quat_wxyz_from_matrix, rotation_angle, skew, so3_exp, so3_log)
 
 __all__ = [
     "HandEyeConfig", "HandEyeDegenerateError", "HandEyeResult", "METHODS",
     "check_motions", "solve_ax_xb", "solve_hand_eye", "relative_motions",
     "estimate_T_base_phantom", "pair_residuals",
     "skew", "so3_exp", "so3_log", "rotation_angle", "make_pose", "invert_pose",
-    "quat_from_matrix", "matrix_from_quat", "pose_error",
+    "quat_wxyz_from_matrix", "matrix_from_quat_wxyz", "pose_error",
 ]
 
 
@@ -234,7 +234,7 @@ def _tsai_lenz(A: np.ndarray, B: np.ndarray) -> np.ndarray:
 
 def _dual_quat(T: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Unit dual quaternion (real, dual), each (4,) (w, x, y, z), of the pose ``T: (4, 4)``."""
-    q = quat_from_matrix(T[:3, :3])
+    q = quat_wxyz_from_matrix(T[:3, :3])
     d = 0.5 * _quat_mul(np.concatenate([[0.0], T[:3, 3]]), q)
     return q, d
 
@@ -269,7 +269,7 @@ def _daniilidis(A: np.ndarray, B: np.ndarray) -> np.ndarray:
     d = lam[0] * w1 + lam[1] * w2
     q_conj = q * np.array([1.0, -1.0, -1.0, -1.0])
     t = 2.0 * _quat_mul(d, q_conj)[1:]
-    return make_pose(matrix_from_quat(q), t)
+    return make_pose(matrix_from_quat_wxyz(q), t)
 
 
 _SOLVERS = {"park_martin": _park_martin, "tsai_lenz": _tsai_lenz, "daniilidis": _daniilidis}

@@ -42,6 +42,8 @@ from typing import Any, Callable, Iterable, Mapping, Sequence
 import numpy as np
 from rosbags.interfaces import Nodetype
 from rosbags.serde import SerdeError
+
+from oralscan.drivers.transforms import matrix_from_quat_xyzw, quat_xyzw_from_matrix
 from rosbags.typesys import Stores, get_typestore, get_types_from_msg
 
 from oralscan.drivers.fr3.description import JOINT_NAMES
@@ -56,7 +58,7 @@ __all__ = [
     "schema_from_encoding", "time_msg", "stamp_ns", "header",
     "joint_state", "joint_state_arrays", "depth_image", "depth_array", "camera_info",
     "camera_info_arrays", "pose_stamped", "pose_matrix", "pose_msg", "tf_message", "tf_transforms",
-    "pointcloud2", "pointcloud2_arrays", "quat_from_matrix", "matrix_from_quat",
+    "pointcloud2", "pointcloud2_arrays",
     "ToothCoverage", "tooth_coverage", "tooth_coverage_arrays", "encode_tooth_coverage",
     "decode_tooth_coverage", "MemoryVoxels", "memory_voxels", "memory_voxels_arrays",
 ]
@@ -802,37 +804,6 @@ def camera_info_arrays(msg: Any) -> tuple[int, np.ndarray, int, int]:
     return stamp_ns(msg), np.array(msg.k, dtype=np.float64).reshape(3, 3), int(msg.width), int(msg.height)
 
 
-def quat_from_matrix(R: Any) -> np.ndarray:
-    """Unit quaternion (x, y, z, w), w >= 0 (ROS order), of a (3, 3) rotation matrix."""
-    R = np.asarray(R, dtype=np.float64)
-    trace = np.trace(R)
-    if trace > 0:
-        s = 2.0 * math.sqrt(1.0 + trace)
-        q = [(R[2, 1] - R[1, 2]) / s, (R[0, 2] - R[2, 0]) / s, (R[1, 0] - R[0, 1]) / s, s / 4]
-    elif R[0, 0] > R[1, 1] and R[0, 0] > R[2, 2]:
-        s = 2.0 * math.sqrt(1.0 + R[0, 0] - R[1, 1] - R[2, 2])
-        q = [s / 4, (R[0, 1] + R[1, 0]) / s, (R[0, 2] + R[2, 0]) / s, (R[2, 1] - R[1, 2]) / s]
-    elif R[1, 1] > R[2, 2]:
-        s = 2.0 * math.sqrt(1.0 + R[1, 1] - R[0, 0] - R[2, 2])
-        q = [(R[0, 1] + R[1, 0]) / s, s / 4, (R[1, 2] + R[2, 1]) / s, (R[0, 2] - R[2, 0]) / s]
-    else:
-        s = 2.0 * math.sqrt(1.0 + R[2, 2] - R[0, 0] - R[1, 1])
-        q = [(R[0, 2] + R[2, 0]) / s, (R[1, 2] + R[2, 1]) / s, s / 4, (R[1, 0] - R[0, 1]) / s]
-    q = np.array(q)
-    q /= np.linalg.norm(q)
-    return -q if q[3] < 0 else q
-
-
-def matrix_from_quat(q: Any) -> np.ndarray:
-    """(3, 3) rotation matrix of a unit quaternion (x, y, z, w)."""
-    x, y, z, w = np.asarray(q, dtype=np.float64)
-    return np.array([
-        [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-        [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-        [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
-    ])
-
-
 def _check_transform(T: Any) -> np.ndarray:
     T = np.asarray(T, dtype=np.float64)
     if T.shape != (4, 4) or not np.all(np.isfinite(T)):
@@ -848,7 +819,7 @@ def _check_transform(T: Any) -> np.ndarray:
 def pose_msg(T: Any) -> Any:
     """``geometry_msgs/Pose`` of a rigid transform T (4, 4)."""
     T = _check_transform(T)
-    x, y, z, w = quat_from_matrix(T[:3, :3])
+    x, y, z, w = quat_xyzw_from_matrix(T[:3, :3])
     point = msg_class("geometry_msgs/msg/Point")(x=T[0, 3], y=T[1, 3], z=T[2, 3])
     quat = msg_class("geometry_msgs/msg/Quaternion")(x=x, y=y, z=z, w=w)
     return msg_class("geometry_msgs/msg/Pose")(position=point, orientation=quat)
@@ -866,7 +837,7 @@ def pose_matrix(msg: Any) -> np.ndarray:
     pose = getattr(msg, "pose", msg)
     o, p = pose.orientation, pose.position
     T = np.eye(4)
-    T[:3, :3] = matrix_from_quat([o.x, o.y, o.z, o.w])
+    T[:3, :3] = matrix_from_quat_xyzw([o.x, o.y, o.z, o.w])
     T[:3, 3] = [p.x, p.y, p.z]
     return T
 
@@ -876,7 +847,7 @@ def tf_message(transforms: Iterable[tuple[int, str, str, Any]]) -> Any:
     items = []
     for stamp, parent, child, T in transforms:
         T = _check_transform(T)
-        x, y, z, w = quat_from_matrix(T[:3, :3])
+        x, y, z, w = quat_xyzw_from_matrix(T[:3, :3])
         tr = msg_class("geometry_msgs/msg/Transform")(
             translation=msg_class("geometry_msgs/msg/Vector3")(x=T[0, 3], y=T[1, 3], z=T[2, 3]),
             rotation=msg_class("geometry_msgs/msg/Quaternion")(x=x, y=y, z=z, w=w))
@@ -893,7 +864,7 @@ def tf_transforms(msg: Any) -> list[tuple[int, str, str, np.ndarray]]:
     for tr in msg.transforms:
         t, r = tr.transform.translation, tr.transform.rotation
         T = np.eye(4)
-        T[:3, :3] = matrix_from_quat([r.x, r.y, r.z, r.w])
+        T[:3, :3] = matrix_from_quat_xyzw([r.x, r.y, r.z, r.w])
         T[:3, 3] = [t.x, t.y, t.z]
         out.append((stamp_ns(tr), tr.header.frame_id, tr.child_frame_id, T))
     return out

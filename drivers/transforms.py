@@ -1,8 +1,9 @@
 """Rigid-transform helpers shared by every package: SO(3) exp/log, poses, quaternions.
 
 Conventions: a transform ``T_a_b`` (4, 4) maps points in frame b into frame a; rotation vectors
-are (3,) rad; quaternions here are ``(w, x, y, z)`` with ``w >= 0`` (the ROS message order
-(x, y, z, w) lives in :mod:`oralscan.drivers.protocol`).
+are (3,) rad; quaternions carry their component order in their names: ``*_quat_wxyz`` (w first: MuJoCo and
+the proprioception) and ``*_quat_xyzw`` (w last, the ROS message order);
+both with ``w >= 0``. This module is the project's one home for them.
 """
 
 from __future__ import annotations
@@ -12,7 +13,7 @@ import math
 import numpy as np
 
 __all__ = ["skew", "so3_exp", "so3_log", "rotation_angle", "make_pose", "invert_pose", "pose_error",
-           "quat_from_matrix", "matrix_from_quat"]
+           "quat_wxyz_from_matrix", "matrix_from_quat_wxyz", "quat_xyzw_from_matrix", "matrix_from_quat_xyzw"]
 
 
 
@@ -84,7 +85,7 @@ def pose_error(T_est: np.ndarray, T_ref: np.ndarray) -> tuple[float, float]:
     return dt, dr
 
 
-def quat_from_matrix(R: np.ndarray) -> np.ndarray:
+def quat_wxyz_from_matrix(R: np.ndarray) -> np.ndarray:
     """Unit quaternion (4,) ``(w, x, y, z)`` with ``w >= 0`` of the rotation ``R: (3, 3)``."""
     R = np.asarray(R, dtype=float)
     tr = float(np.trace(R))
@@ -105,7 +106,7 @@ def quat_from_matrix(R: np.ndarray) -> np.ndarray:
     return -q if q[0] < 0.0 else q
 
 
-def matrix_from_quat(q: np.ndarray) -> np.ndarray:
+def matrix_from_quat_wxyz(q: np.ndarray) -> np.ndarray:
     """Rotation matrix (3, 3) of the quaternion ``q: (4,)`` ``(w, x, y, z)`` (normalised here)."""
     w, x, y, z = np.asarray(q, dtype=float) / np.linalg.norm(q)
     return np.array([
@@ -113,3 +114,13 @@ def matrix_from_quat(q: np.ndarray) -> np.ndarray:
         [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
         [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
     ])
+
+
+def quat_xyzw_from_matrix(R: np.ndarray) -> np.ndarray:
+    """Unit quaternion (4,) ``(x, y, z, w)`` (ROS order) with ``w >= 0`` of the rotation ``R: (3, 3)``."""
+    return np.roll(quat_wxyz_from_matrix(R), -1)
+
+
+def matrix_from_quat_xyzw(q: np.ndarray) -> np.ndarray:
+    """Rotation matrix (3, 3) of the quaternion ``q: (4,)`` ``(x, y, z, w)`` (normalised here)."""
+    return matrix_from_quat_wxyz(np.roll(np.asarray(q, dtype=float), 1))

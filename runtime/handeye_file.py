@@ -41,7 +41,7 @@ import numpy as np
 from oralscan.drivers.config import ConfigError, from_dict, param, to_dict
 from oralscan.drivers.fr3 import description
 
-from oralscan.drivers.transforms import make_pose, matrix_from_quat, pose_error, quat_from_matrix
+from oralscan.drivers.transforms import make_pose, matrix_from_quat_wxyz, pose_error, quat_wxyz_from_matrix
 
 __all__ = ["CalibrationError", "MountTransform", "CalibrationResiduals", "HandEyeCalibration",
            "NominalBounds", "write_calibration", "load_calibration", "check_against_nominal",
@@ -115,7 +115,7 @@ class HandEyeCalibration:
 
     def matrix(self) -> np.ndarray:
         """``T_flange_scanner`` (4, 4), m."""
-        return make_pose(matrix_from_quat(np.array(self.T_flange_scanner.quaternion_wxyz)),
+        return make_pose(matrix_from_quat_wxyz(np.array(self.T_flange_scanner.quaternion_wxyz)),
                          np.array(self.T_flange_scanner.translation))
 
     @classmethod
@@ -125,7 +125,7 @@ class HandEyeCalibration:
         X = np.asarray(X, dtype=float)
         if X.shape != (4, 4) or not np.all(np.isfinite(X)):
             raise CalibrationError(f"T_flange_scanner must be a finite (4, 4) pose, got {X.shape}")
-        q = quat_from_matrix(X[:3, :3])
+        q = quat_wxyz_from_matrix(X[:3, :3])
         return cls(robot_id=robot_id, scanner_id=scanner_id,
                    date=date or datetime.now(timezone.utc).isoformat(timespec="seconds"),
                    method=method,

@@ -28,10 +28,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from oralscan.drivers.transforms import quat_wxyz_from_matrix
+
 __all__ = [
     "DEPTH_SHAPE", "DEPTH_MIN", "DEPTH_MAX", "DepthError", "DepthFrame", "check_depth",
     "check_intrinsics", "PROPRIO_LAYOUT", "PROPRIO_DIM", "ObservationSpec", "OBS_SPEC",
-    "quat_wxyz_from_matrix", "build_proprio",
+    "build_proprio",
 ]
 
 DEPTH_SHAPE: tuple[int, int] = (120, 144)
@@ -128,36 +130,6 @@ class ObservationSpec:
 
 OBS_SPEC = ObservationSpec()
 """The one observation spec of this project (docs/architecture.md, "Observation and policy I/O")."""
-
-
-def quat_wxyz_from_matrix(R: np.ndarray) -> np.ndarray:
-    """Unit quaternion (w, x, y, z) with w ≥ 0 of a rotation matrix.
-
-    Args:
-        R: (3, 3) rotation matrix.
-
-    Returns:
-        (4,) float64, w first, w ≥ 0 (q and −q are the same rotation; w ≥ 0 picks one).
-    """
-    R = np.asarray(R, dtype=np.float64)
-    tr = R[0, 0] + R[1, 1] + R[2, 2]
-    # Shepperd: branch on the largest of (w, x, y, z)^2 for numerical stability.
-    diag = (tr, R[0, 0], R[1, 1], R[2, 2])
-    k = int(np.argmax(diag))
-    if k == 0:
-        s = 2.0 * np.sqrt(1.0 + tr)
-        q = np.array([0.25 * s, (R[2, 1] - R[1, 2]) / s, (R[0, 2] - R[2, 0]) / s, (R[1, 0] - R[0, 1]) / s])
-    elif k == 1:
-        s = 2.0 * np.sqrt(1.0 + R[0, 0] - R[1, 1] - R[2, 2])
-        q = np.array([(R[2, 1] - R[1, 2]) / s, 0.25 * s, (R[0, 1] + R[1, 0]) / s, (R[0, 2] + R[2, 0]) / s])
-    elif k == 2:
-        s = 2.0 * np.sqrt(1.0 - R[0, 0] + R[1, 1] - R[2, 2])
-        q = np.array([(R[0, 2] - R[2, 0]) / s, (R[0, 1] + R[1, 0]) / s, 0.25 * s, (R[1, 2] + R[2, 1]) / s])
-    else:
-        s = 2.0 * np.sqrt(1.0 - R[0, 0] - R[1, 1] + R[2, 2])
-        q = np.array([(R[1, 0] - R[0, 1]) / s, (R[0, 2] + R[2, 0]) / s, (R[1, 2] + R[2, 1]) / s, 0.25 * s])
-    q /= np.linalg.norm(q)
-    return -q if q[0] < 0 else q
 
 
 def build_proprio(q: np.ndarray, dq: np.ndarray, T_world_tcp: np.ndarray,

@@ -49,6 +49,7 @@ from typing import Callable
 import numpy as np
 
 from oralscan.drivers.config import ConfigError, param
+from oralscan.drivers.transforms import so3_exp
 from oralscan.runtime.memory import MemoryConfig, TriStateMemory, UpdateStats
 from oralscan.runtime.observation import (OBS_SPEC, DepthFrame, build_proprio, check_depth,
                                           check_intrinsics)
@@ -59,7 +60,7 @@ from oralscan.runtime.registration import AnchorEstimate, PoseCorrector, Registr
 from oralscan.runtime.workspace import WorkspaceConfig, clamp_to_workspace
 
 __all__ = ["GateConfig", "GateState", "DecisionGate", "SessionConfig", "SessionError", "StepRecord",
-           "ScanSession", "so3_exp", "pose_distance"]
+           "ScanSession", "pose_distance"]
 
 
 # ------------------------------------------------------------------------------------ gate
@@ -193,16 +194,6 @@ class StepRecord:
     policy_s: float
     T_world_scanner_kinematic: np.ndarray
     registration: RegistrationReport | None
-
-
-def so3_exp(w: np.ndarray) -> np.ndarray:
-    """(3, 3) rotation of the rotation vector ``w`` (3,) rad (Rodrigues)."""
-    w = np.asarray(w, dtype=np.float64)
-    th = float(np.linalg.norm(w))
-    Wx = np.array([[0.0, -w[2], w[1]], [w[2], 0.0, -w[0]], [-w[1], w[0], 0.0]])
-    if th < 1e-9:
-        return np.eye(3) + Wx
-    return np.eye(3) + np.sin(th) / th * Wx + (1.0 - np.cos(th)) / th ** 2 * (Wx @ Wx)
 
 
 class ScanSession:

@@ -38,7 +38,8 @@ from oralscan.drivers.config import ConfigError, param
 from oralscan.runtime.observation import OBS_SPEC, DepthFrame
 from oralscan.runtime.policy import Policy
 from oralscan.runtime.pose_history import JointHistoryConfig, JointStateHistory
-from oralscan.runtime.session import DecisionGate, ScanSession, StepRecord, so3_exp
+from oralscan.drivers.transforms import so3_exp
+from oralscan.runtime.session import DecisionGate, ScanSession, StepRecord
 from oralscan.runtime.workspace import clamp_to_workspace
 from oralscan.sim_twin.coverage import CoverageConfig
 from oralscan.sim_twin.curriculum import Curriculum, CurriculumConfig

@@ -28,6 +28,7 @@ import numpy as np
 from oralscan.drivers.config import param
 from oralscan.drivers.fr3 import limits as fr3
 from oralscan.drivers.fr3.description import JOINT_NAMES, URDF_PATH
+from oralscan.drivers.transforms import quat_wxyz_from_matrix
 
 __all__ = ["World", "WorldConfig", "ContactEvent"]
 
@@ -75,12 +76,6 @@ def _check(name: str, x, shape: tuple[int, ...]) -> np.ndarray:
     if not np.all(np.isfinite(x)):
         raise ValueError(f"{name} must be finite")
     return x
-
-
-def _quat_wxyz(R: np.ndarray) -> np.ndarray:
-    quat = np.empty(4)
-    mujoco.mju_mat2Quat(quat, np.ascontiguousarray(R, dtype=float).ravel())
-    return quat
 
 
 def _jaw_pieces(vertices: np.ndarray, faces: np.ndarray, cell: float, thickness: float) -> list[np.ndarray]:
@@ -148,7 +143,7 @@ class World:
             damp.set_to_velocity(kv=cfg.kd[j])
             for act in (stiff, damp):
                 act.ctrllimited = mujoco.mjtLimited.mjLIMITED_FALSE
-        jaw = spec.worldbody.add_body(name="jaw", pos=T_world_jaw[:3, 3], quat=_quat_wxyz(T_world_jaw[:3, :3]))
+        jaw = spec.worldbody.add_body(name="jaw", pos=T_world_jaw[:3, 3], quat=quat_wxyz_from_matrix(T_world_jaw[:3, :3]))
         names = []
         for i, points in enumerate(_jaw_pieces(V, F.astype(np.int64), cfg.jaw_cell_size, cfg.jaw_thickness)):
             spec.add_mesh(name=f"jaw_mesh_{i}", uservert=points.ravel().tolist())

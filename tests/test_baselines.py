@@ -7,11 +7,12 @@ from oralscan.policy_models.baselines import (DenseSweepPolicy, FrontierNBVPolic
                                               ViewFilterConfig, VolumetricNBVPolicy, relative_action)
 from oralscan.policy_models.baselines.nbv_frontier import frontier_seeds
 from oralscan.runtime.memory import frontier_mask
-from oralscan.policy_models.baselines.view_filter import quat_wxyz_to_matrix, tcp_pose_from_proprio, view_poses
+from oralscan.drivers.transforms import matrix_from_quat_wxyz, quat_wxyz_from_matrix, so3_exp
+from oralscan.policy_models.baselines.view_filter import tcp_pose_from_proprio, view_poses
 from oralscan.runtime.kinematics import Kinematics
 from oralscan.runtime.memory import FREE, OCCUPIED, UNKNOWN
-from oralscan.runtime.observation import OBS_SPEC, build_proprio, quat_wxyz_from_matrix
-from oralscan.runtime.session import SessionConfig, so3_exp
+from oralscan.runtime.observation import OBS_SPEC, build_proprio
+from oralscan.runtime.session import SessionConfig
 from oralscan.runtime.workspace import WorkspaceConfig
 from oralscan.sim_twin.jaws import generate_jaw
 from oralscan.sim_twin.rollout import LockstepRollout, RolloutConfig
@@ -68,7 +69,7 @@ def test_tcp_pose_from_proprio_round_trips(kin):
     p = build_proprio(q, np.zeros(7), T, WS.centre_array)
     np.testing.assert_allclose(tcp_pose_from_proprio(p, WS), T, atol=1e-6)
     qw = quat_wxyz_from_matrix(T[:3, :3])
-    np.testing.assert_allclose(quat_wxyz_to_matrix(qw), T[:3, :3], atol=1e-12)
+    np.testing.assert_allclose(matrix_from_quat_wxyz(qw), T[:3, :3], atol=1e-12)
 
 
 def test_view_poses_look_at_the_target_from_the_depth_with_minimal_roll():

@@ -14,7 +14,7 @@ from hypothesis import strategies as st
 
 from oralscan.calibration.handeye import (
     METHODS, HandEyeConfig, HandEyeDegenerateError, estimate_T_base_phantom, invert_pose,
-    make_pose, matrix_from_quat, pose_error, quat_from_matrix, relative_motions, so3_exp, so3_log,
+    make_pose, matrix_from_quat_wxyz, pose_error, quat_wxyz_from_matrix, relative_motions, so3_exp, so3_log,
     solve_ax_xb, solve_hand_eye)
 
 # nominal mount: scanner x = flange y, scanner y = flange z, scanner z = flange x, 0.2 m out
@@ -48,9 +48,9 @@ def _perturb(rng, T, sigma_t, sigma_r):
 def test_so3_log_exp_and_quaternion_round_trip(w):
     R = so3_exp(np.array(w))
     assert np.allclose(so3_exp(so3_log(R)), R, atol=1e-9)
-    q = quat_from_matrix(R)
+    q = quat_wxyz_from_matrix(R)
     assert q[0] >= 0.0 and abs(np.linalg.norm(q) - 1.0) < 1e-12
-    assert np.allclose(matrix_from_quat(q), R, atol=1e-12)
+    assert np.allclose(matrix_from_quat_wxyz(q), R, atol=1e-12)
 
 
 def test_so3_log_near_pi():

@@ -4,8 +4,9 @@ import numpy as np
 import pinocchio as pin
 import pytest
 
+from oralscan.drivers.transforms import quat_wxyz_from_matrix
 from oralscan.runtime.observation import (DEPTH_SHAPE, OBS_SPEC, PROPRIO_DIM, DepthError, build_proprio,
-                                          check_depth, check_intrinsics, quat_wxyz_from_matrix)
+                                          check_depth, check_intrinsics)
 
 
 def random_rotation(rng):

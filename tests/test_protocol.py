@@ -7,6 +7,7 @@ import pytest
 
 from oralscan.drivers import protocol as p
 from oralscan.drivers.protocol import ProtocolError
+from oralscan.drivers.transforms import matrix_from_quat_xyzw, quat_xyzw_from_matrix
 
 RNG_SEED = 20240601
 
@@ -14,7 +15,7 @@ RNG_SEED = 20240601
 def _rotation(rng):
     q = rng.normal(size=4)
     q /= np.linalg.norm(q)
-    return p.matrix_from_quat(q)
+    return matrix_from_quat_xyzw(q)
 
 
 def _transform(rng):
@@ -120,7 +121,7 @@ def test_extractors_invert_builders():
         T = _transform(rng)
         T2 = p.pose_matrix(p.decode(p.POSE_STAMPED, p.encode(p.POSE_STAMPED, p.pose_stamped(1, T))))
         np.testing.assert_allclose(T, T2, atol=1e-12)
-        q = p.quat_from_matrix(T[:3, :3])
+        q = quat_xyzw_from_matrix(T[:3, :3])
         assert q[3] >= 0 and abs(np.linalg.norm(q) - 1) < 1e-12
 
     items = [(7, "world", "base", _transform(rng)), (8, "base", "flange", _transform(rng))]

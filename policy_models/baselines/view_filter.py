@@ -31,12 +31,13 @@ import numpy as np
 import pinocchio as pin
 
 from oralscan.drivers.config import ConfigError, param
+from oralscan.drivers.transforms import matrix_from_quat_wxyz
 from oralscan.runtime.kinematics import Kinematics
 from oralscan.runtime.observation import DEPTH_MAX, DEPTH_MIN, DEPTH_SHAPE, OBS_SPEC
 from oralscan.runtime.workspace import WorkspaceConfig
 from oralscan.sim_twin.scanner import SimScannerConfig, intrinsics
 
-__all__ = ["ViewFilterConfig", "ViewFilter", "quat_wxyz_to_matrix", "tcp_pose_from_proprio",
+__all__ = ["ViewFilterConfig", "ViewFilter", "tcp_pose_from_proprio",
            "view_poses", "relative_action", "voxel_centres"]
 
 
@@ -66,22 +67,12 @@ class ViewFilterConfig:
                                   f"{self.support_hi[i]}")
 
 
-def quat_wxyz_to_matrix(q: np.ndarray) -> np.ndarray:
-    """(3, 3) rotation of a quaternion (w, x, y, z) (normalised first)."""
-    w, x, y, z = np.asarray(q, dtype=np.float64) / np.linalg.norm(q)
-    return np.array([
-        [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-        [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-        [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
-    ])
-
-
 def tcp_pose_from_proprio(proprio: np.ndarray, workspace: WorkspaceConfig) -> np.ndarray:
     """(4, 4) T_world_tcp from the 21-D proprioception (slices 14:17 position relative to the
     dental centre, 17:21 quaternion (w, x, y, z) in world)."""
     p = np.asarray(proprio, dtype=np.float64)
     T = np.eye(4)
-    T[:3, :3] = quat_wxyz_to_matrix(p[17:21])
+    T[:3, :3] = matrix_from_quat_wxyz(p[17:21])
     T[:3, 3] = p[14:17] + workspace.centre_array
     return T
 
