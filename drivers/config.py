@@ -29,7 +29,7 @@ from typing import Any, Mapping, TypeVar
 
 T = TypeVar("T")
 
-__all__ = ["ConfigError", "param", "from_dict", "load_toml", "to_dict", "describe"]
+__all__ = ["ConfigError", "param", "from_dict", "read_toml", "merge_tables", "load_toml", "to_dict", "describe"]
 
 
 class ConfigError(ValueError):
@@ -188,11 +188,11 @@ def _validate_defaults(obj: Any, prefix: str) -> None:
             _convert(key, hints[f.name], value, f.metadata)
 
 
-def load_toml(cls: type[T], path: str | Path, section: str | None = None) -> T:
-    """Load ``cls`` from a TOML file (optionally from one ``[section]`` of it).
+def read_toml(path: str | Path) -> dict[str, Any]:
+    """The tables of a TOML file, unvalidated.
 
     Raises:
-        ConfigError: the file is missing, is not valid TOML, or holds an invalid value.
+        ConfigError: the file is missing, cannot be read or is not valid TOML (the path named).
     """
     path = Path(path)
     try:
@@ -205,6 +205,25 @@ def load_toml(cls: type[T], path: str | Path, section: str | None = None) -> T:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"config file {path} is not valid TOML: {exc}") from exc
+    return data
+
+
+def merge_tables(base: dict[str, Any], over: dict[str, Any]) -> dict[str, Any]:
+    """``base`` with ``over`` laid on top, table by table, key by key (neither is changed)."""
+    out = dict(base)
+    for key, value in over.items():
+        out[key] = merge_tables(out[key], value) if isinstance(value, dict) and isinstance(out.get(key), dict) \
+            else value
+    return out
+
+
+def load_toml(cls: type[T], path: str | Path, section: str | None = None) -> T:
+    """Load ``cls`` from a TOML file (optionally from one ``[section]`` of it).
+
+    Raises:
+        ConfigError: the file is missing, is not valid TOML, or holds an invalid value.
+    """
+    data = read_toml(path)
     if section is not None:
         data = data.get(section, {})
     try:

@@ -21,11 +21,12 @@ from pathlib import Path
 
 import numpy as np
 
-from oralscan.drivers.config import ConfigError, load_toml, param
+from oralscan.drivers.config import ConfigError, from_dict, merge_tables, param, read_toml
 from oralscan.runtime.pose_history import JointHistoryConfig
 from oralscan.runtime.policy import OnnxPolicyConfig
 from oralscan.runtime.recorder import RecorderConfig
 from oralscan.runtime.registration import RegistrationConfig
+from oralscan.runtime.safety import DEFAULT_CONFIG_PATH as SAFETY_BASE_PATH
 from oralscan.runtime.safety import SafetyConfig, check_consistency
 from oralscan.runtime.session import GateConfig, SessionConfig
 from oralscan.runtime.trajectory import TrajectoryConfig
@@ -185,15 +186,26 @@ def pose_matrix_from_config(position, quaternion_wxyz) -> np.ndarray:
 def load_runtime_config(path: str | Path | None = None) -> RuntimeConfig:
     """Load and cross-check a runtime config (default: the shipped twin config).
 
+    The ``[safety]`` section is layered: ``runtime/configs/safety.toml`` (the shipped supervisor
+    limits, :data:`SAFETY_BASE_PATH`) first, then the file's own ``[safety]`` keys on top, so a
+    config overrides only what it names and every other limit comes from safety.toml.
+
     Raises:
         ConfigError: missing or malformed file, bad value (named), or sections that disagree
             (e.g. the safety box is not the workspace box).
     """
-    cfg = load_toml(RuntimeConfig, CONFIG_DIR / "twin.toml" if path is None else path)
+    path = CONFIG_DIR / "twin.toml" if path is None else Path(path)
+    data = read_toml(path)
+    base = read_toml(SAFETY_BASE_PATH).get("safety", {})
+    data["safety"] = merge_tables(base, data.get("safety", {}))
+    try:
+        cfg = from_dict(RuntimeConfig, data)
+    except ConfigError as exc:
+        raise ConfigError(f"{path}: {exc}") from None
     try:
         check_consistency(cfg.safety, cfg.workspace, cfg.trajectory.limits)
     except ConfigError as exc:
-        raise ConfigError(f"{path or 'twin.toml'}: {exc}") from None
+        raise ConfigError(f"{path}: {exc}") from None
     return cfg
 
 

@@ -63,3 +63,27 @@ def test_load_toml_errors(tmp_path):
     wrong.write_text('[inner]\ncount = 40\n')
     with pytest.raises(ConfigError, match=r"wrong.toml: inner.count = 40"):
         load_toml(Outer, wrong)
+
+
+def test_runtime_safety_section_is_safety_toml_under_the_files_own_keys(tmp_path, monkeypatch):
+    """runtime/configs/safety.toml is the base layer of every runtime config's [safety]."""
+    import shutil
+
+    from oralscan.runtime import runtime_config as rc
+    from oralscan.runtime.safety import DEFAULT_CONFIG_PATH, load_safety_config
+
+    shipped = rc.load_runtime_config(rc.CONFIG_DIR / "fr3.toml")
+    assert shipped.safety == load_safety_config()        # fr3.toml names no [safety] key of its own
+    base = tmp_path / "safety.toml"
+    shutil.copy(DEFAULT_CONFIG_PATH, base)
+    base.write_text(base.read_text().replace("speed_max = 0.05", "speed_max = 0.04", 1))
+    monkeypatch.setattr(rc, "SAFETY_BASE_PATH", base)
+    twin = rc.load_runtime_config()
+    assert twin.safety.tcp.speed_max == 0.04                           # from the base layer
+    assert twin.safety.staleness == rc.load_runtime_config().safety.staleness  # twin.toml's own keys
+    own = tmp_path / "rt.toml"
+    own.write_text((rc.CONFIG_DIR / "twin.toml").read_text() + "\n[safety.tcp]\nspeed_max = 0.03\n")
+    assert rc.load_runtime_config(own).safety.tcp.speed_max == 0.03    # the file's key wins
+    base.write_text("[safety.tcp]\nspeed_max = -1.0\n")
+    with pytest.raises(ConfigError, match="speed_max"):
+        rc.load_runtime_config()
