@@ -42,6 +42,7 @@ __all__ = [
     "Grant", "ROLE_GRANTS", "ROLES", "ALL_TOPICS", "AccessControlConfig", "NodeSecurity",
     "RouterSecurity", "access_control", "router_config", "write_router_config",
     "load_access_control", "load_node_security", "tls_endpoint", "IDENTITIES", "TRANSPORTS",
+    "resolve_security_paths",
 ]
 
 IDENTITIES = ("certificate", "password")
@@ -233,6 +234,13 @@ class NodeSecurity:
                                          "node that may connect (identity = password)")
     verify_name_on_connect: bool = param(True, doc="check that the router's certificate names the "
                                                    "host connected to (DNS or IP SAN)")
+    role: str = param("", choices=("",) + tuple(ROLE_GRANTS),
+                      doc="the ACL role this node's identity holds (runtime, arm_driver, "
+                          "scanner_driver, twin, operator, monitor); each program refuses a file "
+                          "of a role it does not play; empty for the router")
+    router: tuple[str, ...] = param((), doc="endpoint(s) of the Zenoh router this node connects "
+                                            "to in client mode, e.g. tls/localhost:7447 "
+                                            "(--connect overrides)")
 
     def __post_init__(self) -> None:
         missing = []
@@ -251,6 +259,10 @@ class NodeSecurity:
                 raise ValueError(f"user {self.user!r} must be 1-64 letters, digits or '_.@-'")
         if bool(self.certificate) != bool(self.private_key):
             missing.append("certificate and private_key together")
+        for ep in self.router:
+            if not isinstance(ep, str) or not ep.startswith(f"{self.transport}/") or ":" not in ep:
+                raise ValueError(f"router endpoint {ep!r} must be '{self.transport}/<host>:<port>' "
+                                 f"(transport = {self.transport!r})")
         if missing:
             raise ValueError("missing " + "; ".join(missing))
 
@@ -367,6 +379,11 @@ def write_router_config(path: str | Path, listen: Iterable[str], router: RouterS
             + "\n")
     path.write_text(text, encoding="utf-8")
     return path
+
+
+def resolve_security_paths(cfg: NodeSecurity, base: str | Path) -> NodeSecurity:
+    """``cfg`` with its relative file paths taken relative to the folder ``base``."""
+    return _resolve(cfg, Path(base))
 
 
 def _resolve(cfg: NodeSecurity, base: Path) -> NodeSecurity:
