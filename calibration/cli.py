@@ -40,6 +40,7 @@ from oralscan.drivers import bus
 from oralscan.drivers.config import ConfigError
 from oralscan.drivers.fr3 import description
 from oralscan.drivers.protocol import Keys
+from oralscan.drivers.secure_bus import add_security_arguments, load_security_file, plan_bus
 from oralscan.drivers.transforms import invert_pose, pose_error
 from oralscan.runtime.handeye_file import (CalibrationError, CalibrationResiduals, HandEyeCalibration,
                                            check_against_nominal, load_checked_calibration,
@@ -107,6 +108,7 @@ def _parser() -> argparse.ArgumentParser:
     common(c)
     c.add_argument("--robot", choices=("twin", "fr3"), required=True,
                    help="twin: start the twin as a child process; fr3: the real drivers")
+    add_security_arguments(c, real_arm=True)
     c.add_argument("--runtime-config", type=Path, default=None,
                    help="runtime TOML for the motion path (default: the shipped configs/<robot>.toml)")
     c.add_argument("--out", type=Path, required=True, help="the recording to write (.mcap, new)")
@@ -219,14 +221,22 @@ def _collect(args: argparse.Namespace, cfg: CalibrateConfig, line: _Line) -> int
     keys = Keys(rt.bus.namespace)
     stop = threading.Event()
     previous = {s: signal.signal(s, lambda *_: stop.set()) for s in (signal.SIGINT, signal.SIGTERM)}
-    listen, connect = list(rt.bus.listen), list(rt.bus.connect)
+    listen, connect, mode = list(rt.bus.listen), list(rt.bus.connect), rt.bus.mode
+    security = load_security_file(args.security) if args.security else rt.security
     if twin:
+        if args.security is not None:
+            raise ConfigError("collect --robot twin runs on a private loopback bus; --security is "
+                              "for --robot fr3")
         port = free_port()
-        listen, connect = [bus.endpoint(port)], []
+        listen, connect, security = [bus.endpoint(port)], [], None
+    elif security is not None and security.identity != "none":
+        listen, connect, mode = [], [], "client"  # a client of security.router
+    plan = plan_bus(PROG, security, ("runtime",), listen=listen, connect=connect, mode=mode,
+                    real_arm=not twin, insecure=args.insecure_open_bus)
     child = None
     recording = None
     try:
-        with bus.open_session(listen=listen, connect=connect, mode=rt.bus.mode) as session:
+        with plan.open() as session:
             if twin:
                 child = _start_twin(args, rt, cfg, port, args.out.with_suffix(".twin.log"))
             try:

@@ -123,22 +123,22 @@ def plan_bus(program: str, security: NodeSecurity | None, roles: Iterable[str], 
     if not hardened:
         if real_arm and not insecure:
             raise ConfigError(
-                f"{program}: refusing to open an unauthenticated bus for the real arm (any local "
+                f"refusing to open an unauthenticated bus for the real arm (any local "
                 f"process could command it): give --security FILE (mutual TLS + the router's ACL, "
                 f"docs/security.md) or, on an isolated bench only, {INSECURE_FLAG}")
         return BusPlan(mode, listen, connect, security, False)
     if security.role not in roles:
-        raise ConfigError(f"{program}: security.role = {security.role!r}, but this program plays "
+        raise ConfigError(f"security.role = {security.role!r}, but {program} plays "
                           f"{' or '.join(repr(r) for r in roles)}")
     if listen:
-        raise ConfigError(f"{program}: a secured node only connects to the router; it must not "
+        raise ConfigError("a secured node only connects to the router; it must not "
                           f"listen on {list(listen)}")
     connect = connect or security.router
     if not connect:
-        raise ConfigError(f"{program}: no router endpoint: set security.router or give --connect")
+        raise ConfigError(f"no router endpoint: set security.router or give --connect")
     bad = [ep for ep in connect if not ep.startswith(f"{security.transport}/")]
     if bad:
-        raise ConfigError(f"{program}: endpoint(s) {bad} are not security.transport = "
+        raise ConfigError(f"endpoint(s) {bad} are not security.transport = "
                           f"{security.transport!r}")
     security.config_entries()  # refuses missing files and readable keys now, with their names
     return BusPlan("client", (), connect, security, True)

@@ -97,7 +97,8 @@ ROLE_GRANTS: Mapping[str, Grant] = {
     # The MuJoCo twin stands in for both drivers and also reports contacts.
     "twin": Grant(
         publish=("joint_states", "arm_status", "depth", "camera_info", "contact", "tooth_coverage"),
-        subscribe=("joint_command", "estop"), serve=("arm_recover",),
+        # policy_step, cloud, status: its evaluator scores the runtime's scan
+        subscribe=("joint_command", "estop", "policy_step", "cloud", "status"), serve=("arm_recover",),
         alive=("twin", "arm_driver", "fr3_driver", "scanner_driver"), watch=True),
     # An authorised operator console (oralscan-ctl): scan control, reset, recover and e-stop.
     "operator": Grant(

@@ -3,6 +3,10 @@
     oralscan-runtime --robot twin --once            # scan a generated jaw in the twin, then exit
     oralscan-runtime --robot fr3 --config /etc/oralscan/lab.toml   # serve (systemd)
 
+``--robot fr3`` needs a hardened bus (``[security]`` in the config or ``--security FILE``:
+mutual TLS through ``oralscan-router``, docs/security.md) and refuses an open one unless given
+``--insecure-open-bus``. ``--robot twin`` may run open on its private loopback port.
+
 ``--robot twin`` starts the twin (``oralscan-twin``: MuJoCo arm + simulated scanner behind the
 same drivers and messages as the hardware) as a child process on a private loopback endpoint,
 so the main job needs no other setup. Each run writes ``<recording.dir>/<UTC time>/``: the MCAP
@@ -39,6 +43,7 @@ from pathlib import Path
 from oralscan.drivers import bus
 from oralscan.drivers.config import ConfigError
 from oralscan.drivers.protocol import Keys
+from oralscan.drivers.secure_bus import BusPlan, add_security_arguments, load_security_file, plan_bus
 from oralscan.drivers.fr3.description import T_flange_scanner as nominal_T_flange_scanner
 from oralscan.runtime.handeye_file import CalibrationError, load_checked_calibration
 from oralscan.runtime.kinematics import Kinematics
@@ -78,6 +83,9 @@ def _parser() -> argparse.ArgumentParser:
                    help="Zenoh endpoint to connect to (repeatable; overrides [bus].connect)")
     p.add_argument("--horizon", type=int, default=None, help="override [session].horizon (decisions)")
     p.add_argument("--quiet", action="store_true", help="no progress line")
+    add_security_arguments(p, real_arm=True)
+    p.add_argument("--twin-security", type=Path, default=None, metavar="FILE",
+                   help="twin only, hardened bus: the twin child's own [security] file (role twin)")
     return p
 
 
@@ -109,9 +117,35 @@ def _run_dir(cfg: RuntimeConfig, override: Path | None) -> Path:
     return path
 
 
+def _bus_plan(args: argparse.Namespace, cfg: RuntimeConfig) -> BusPlan:
+    """How the runtime opens its bus: hardened (``--security`` or ``[security]``: a client of the
+    router, ``[bus]`` endpoints unused) or open (``[bus]``; twin mode on a private free loopback
+    port). ``--robot fr3`` refuses an open bus without ``--insecure-open-bus``.
+
+    Raises:
+        ConfigError: see :func:`~oralscan.drivers.secure_bus.plan_bus`; twin mode on a hardened
+            bus without ``--twin-security``.
+    """
+    security = load_security_file(args.security) if args.security else cfg.security
+    hardened = security is not None and security.identity != "none"
+    if hardened:
+        listen, connect, mode = list(args.listen or ()), list(args.connect or ()), "client"
+        if args.robot == "twin" and args.twin_security is None:
+            raise ConfigError("twin mode on a hardened bus needs --twin-security FILE (the twin's "
+                              "own certificate, role twin)")
+    else:
+        listen, connect, mode = list(args.listen or cfg.bus.listen), list(args.connect or cfg.bus.connect), cfg.bus.mode
+        if args.robot == "twin" and not args.listen:
+            listen = [bus.endpoint(free_port())]
+    return plan_bus("oralscan-runtime", security, ("runtime",), listen=listen, connect=connect,
+                    mode=mode, real_arm=args.robot == "fr3", insecure=args.insecure_open_bus)
+
+
 def _start_twin(args: argparse.Namespace, cfg: RuntimeConfig, endpoint: str, run_dir: Path) -> subprocess.Popen:
-    """The twin node as a child process, connected to the runtime's private endpoint."""
-    cmd = [sys.executable, "-m", "oralscan.sim_twin.node", "--connect", endpoint,
+    """The twin node as a child process, connected to the runtime's private endpoint (or, on a
+    hardened bus, to the router with ``--twin-security``)."""
+    security = ["--security", str(args.twin_security)] if args.twin_security else []
+    cmd = [sys.executable, "-m", "oralscan.sim_twin.node", "--connect", endpoint, *security,
            "--namespace", cfg.bus.namespace, "--jaw", args.jaw, "--arch", args.arch,
            "--run-dir", str(run_dir), "--centre", *(str(c) for c in cfg.workspace.centre),
            "--realtime-priority", str(cfg.control.realtime_priority)]
@@ -160,19 +194,15 @@ def _print_summary(summary: RunSummary, run_dir: Path, metrics: dict | None) -> 
 
 
 async def _serve(args: argparse.Namespace, cfg: RuntimeConfig, policy: OnnxPolicy, kin: Kinematics,
-                 run_dir: Path) -> int:
+                 run_dir: Path, plan: BusPlan) -> int:
     twin = None
-    listen = list(args.listen or cfg.bus.listen)
-    connect = list(args.connect or cfg.bus.connect)
     if args.robot == "twin":
-        if not args.listen:
-            listen = [bus.endpoint(free_port())]
         # started before this thread is raised to SCHED_FIFO (a child inherits the policy)
-        twin = _start_twin(args, cfg, listen[0], run_dir)
+        twin = _start_twin(args, cfg, plan.connect[0] if plan.hardened else plan.listen[0], run_dir)
     # Zenoh's threads inherit the policy of the thread that opens the session
     sched = os.sched_getscheduler(0), os.sched_getparam(0)
     priority_error = set_realtime_priority(cfg.control.realtime_priority)
-    session = bus.open_session(listen=listen, connect=connect, mode=cfg.bus.mode)
+    session = plan.open()
     notifier = Notifier()
     service = RuntimeService(cfg, session, policy, kin, run_dir, policy_path=policy.path)
     loop = asyncio.get_running_loop()
@@ -263,6 +293,7 @@ def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     try:
         cfg, policy, kin = _load(args)
+        plan = _bus_plan(args, cfg)
         run_dir = _run_dir(cfg, args.runs)
     except (ConfigError, PolicyError, CalibrationError) as exc:
         print(f"oralscan-runtime: {exc}", file=sys.stderr)
@@ -271,7 +302,9 @@ def main(argv: list[str] | None = None) -> int:
         print(f"oralscan-runtime: cannot create the run folder: {exc}", file=sys.stderr)
         return 2
     try:
-        return asyncio.run(_serve(args, cfg, policy, kin, run_dir))
+        if not args.quiet or not plan.hardened:
+            print(f"oralscan-runtime: {plan.describe()}", file=sys.stderr)
+        return asyncio.run(_serve(args, cfg, policy, kin, run_dir, plan))
     except (TimeoutError, ValueError) as exc:
         print(f"oralscan-runtime: {exc}", file=sys.stderr)
         return 1

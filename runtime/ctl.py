@@ -3,6 +3,7 @@
 Examples::
 
     oralscan-ctl --connect tcp/127.0.0.1:7447 status
+    oralscan-ctl --security /etc/oralscan/pki/operator.toml estop   # hardened bus (via the router)
     oralscan-ctl start --params '{"jaw": "held-out:0"}'
     oralscan-ctl stop
     oralscan-ctl reset
@@ -23,7 +24,9 @@ import time
 from typing import Any
 
 from oralscan.drivers import bus, protocol
+from oralscan.drivers.config import ConfigError
 from oralscan.drivers.protocol import Keys, ProtocolError
+from oralscan.drivers.secure_bus import add_security_arguments, load_security_file, plan_bus
 
 __all__ = ["main", "status_to_dict", "STATE_NAMES"]
 
@@ -66,14 +69,21 @@ def _parser() -> argparse.ArgumentParser:
     estop.add_argument("--release", action="store_true", help="release the e-stop input")
     estop.add_argument("--reason", default="operator", help="reason recorded with the e-stop")
     sub.add_parser("recover", help="FR3 driver: automatic error recovery")
+    add_security_arguments(p)
     return p
 
 
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     keys = Keys(args.namespace)
-    connect = args.connect or [bus.endpoint(7447)]
-    with bus.open_session(connect=connect, mode="client") as session:
+    try:
+        plan = plan_bus("oralscan-ctl", load_security_file(args.security) if args.security else None,
+                        ("operator", "monitor"), connect=args.connect or (), mode="client")
+    except ConfigError as exc:
+        print(f"oralscan-ctl: {exc}", file=sys.stderr)
+        return 2
+    connect = list(plan.connect) or [bus.endpoint(7447)]
+    with bus.open_session(connect=connect, mode="client", security=plan.security) as session:
         if args.command == "estop":
             pub = bus.Publisher(session, keys.estop, protocol.ESTOP)
             pub.put(protocol.make(protocol.ESTOP, header=protocol.header(time.time_ns(), "world"),

@@ -64,6 +64,8 @@ from foxglove.messages import (Color, CubePrimitive, LinePrimitive, LinePrimitiv
 from oralscan.drivers import bus, protocol
 from oralscan.drivers.config import ConfigError, from_dict, load_toml, param, to_dict
 from oralscan.drivers.protocol import Keys, ProtocolError, ToothCoverage
+from oralscan.drivers.secure_bus import add_security_arguments, load_security_file, plan_bus
+from oralscan.drivers.security import NodeSecurity
 from oralscan.runtime.observation import DEPTH_MAX, DEPTH_MIN
 from oralscan.runtime.runtime_config import CONFIG_DIR, load_runtime_config
 from oralscan.runtime.view_scene import (colour_ramp, evenly, frustum_segments, nearest_tooth_coverage,
@@ -459,19 +461,21 @@ class LiveView:
 # --------------------------------------------------------------------------------------------
 
 def open_bus(connect: list[str], listen: list[str], wait_s: float,
-             sleep: Callable[[float], None] = time.sleep) -> zenoh.Session:
+             sleep: Callable[[float], None] = time.sleep,
+             security: NodeSecurity | None = None) -> zenoh.Session:
     """A Zenoh session for the view: a client of ``connect`` (retried until it answers, at most
-    ``wait_s``), or a peer listening on ``listen`` that the runtime connects to.
+    ``wait_s``), or a peer listening on ``listen`` that the runtime connects to. With
+    ``security`` (a ``monitor`` or ``operator`` identity) it is a client of the router.
 
     Raises:
         TimeoutError: nothing answered on ``connect`` within ``wait_s``.
     """
     if listen:
-        return bus.open_session(listen=listen, connect=connect, mode="peer")
+        return bus.open_session(listen=listen, connect=connect, mode="peer", security=security)
     deadline = time.monotonic() + wait_s
     while True:
         try:
-            return bus.open_session(connect=connect, mode="client")
+            return bus.open_session(connect=connect, mode="client", security=security)
         except zenoh.ZError as exc:
             if time.monotonic() >= deadline:
                 raise TimeoutError(f"no Zenoh peer answered on {connect} within {wait_s} s: {exc}") from exc
@@ -491,6 +495,7 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--host", default=None, help="WebSocket bind address (default 127.0.0.1)")
     p.add_argument("--port", type=int, default=None, help="WebSocket port (default 8765; 0 = any free port)")
     p.add_argument("--wait-s", type=float, default=120.0, help="how long to retry --connect at start, s")
+    add_security_arguments(p)
     return p
 
 
@@ -506,7 +511,13 @@ def _load(args: argparse.Namespace) -> tuple[LiveViewConfig, Keys, WorkspaceConf
 def main(argv: list[str] | None = None) -> int:
     """Run the view until SIGTERM / SIGINT. Exit 0; 1 when the bus never answered; 2 on bad config."""
     args = _parser().parse_args(argv)
-    if not args.connect and not args.listen:
+    try:
+        plan = plan_bus("oralscan-view", load_security_file(args.security) if args.security else None,
+                        ("monitor", "operator"), listen=args.listen or (), connect=args.connect or ())
+    except ConfigError as exc:
+        print(f"oralscan-view: {exc}", file=sys.stderr)
+        return 2
+    if not plan.connect and not plan.listen:
         print("oralscan-view: give --connect ENDPOINT (the runtime) or --listen ENDPOINT", file=sys.stderr)
         return 2
     try:
@@ -515,7 +526,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"oralscan-view: {exc}", file=sys.stderr)
         return 2
     try:
-        session = open_bus(args.connect or [], args.listen or [], args.wait_s)
+        session = open_bus(list(plan.connect), list(plan.listen), args.wait_s, security=plan.security)
     except (TimeoutError, ValueError) as exc:
         print(f"oralscan-view: {exc}", file=sys.stderr)
         return 1

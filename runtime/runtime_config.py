@@ -7,7 +7,10 @@ poses · ``[perception]`` the 20 Hz worker · ``[policy]`` which policy file, on
 ``[recording]`` where runs go, MCAP chunking, cloud period · ``[robot]`` base placement and the
 hand-eye calibration file · ``[workspace]`` ``[session]`` ``[gate]`` ``[history]`` the
 perception-policy core · ``[safety]`` every supervisor limit · ``[trajectory]`` ruckig shaping ·
-``[registration]`` online pose correction (off by default; ``docs/registration.md``).
+``[registration]`` online pose correction (off by default; ``docs/registration.md``) ·
+``[security]`` optional bus authentication (:class:`~oralscan.drivers.security.NodeSecurity`:
+certificate, key, CA, role, router; relative paths are relative to the config file). Without it
+the bus is open; ``docs/security.md`` says what each mode trusts.
 
 The shipped defaults are ``runtime/configs/twin.toml`` (the twin) and ``runtime/configs/fr3.toml``
 (the real arm); both are complete, commented files.
@@ -15,13 +18,14 @@ The shipped defaults are ``runtime/configs/twin.toml`` (the twin) and ``runtime/
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from importlib import resources
 from pathlib import Path
 
 import numpy as np
 
 from oralscan.drivers.config import ConfigError, load_toml, param
+from oralscan.drivers.security import NodeSecurity, resolve_security_paths
 from oralscan.runtime.pose_history import JointHistoryConfig
 from oralscan.runtime.policy import OnnxPolicyConfig
 from oralscan.runtime.recorder import RecorderConfig
@@ -47,8 +51,10 @@ class BusConfig:
 
     namespace: str = param("oralscan", doc="key-expression prefix shared by every node")
     mode: str = param("peer", choices=("peer", "client", "router"), doc="Zenoh session mode")
-    listen: tuple[str, ...] = param(("tcp/127.0.0.1:7447",), doc="endpoints this runtime listens on")
-    connect: tuple[str, ...] = param((), doc="endpoints to connect to (drivers, routers)")
+    listen: tuple[str, ...] = param(("tcp/127.0.0.1:7447",),
+                                    doc="endpoints this runtime listens on (open bus only)")
+    connect: tuple[str, ...] = param((), doc="endpoints to connect to (drivers, routers; open bus "
+                                             "only: a hardened runtime connects to security.router)")
 
 
 @dataclass(frozen=True)
@@ -161,6 +167,8 @@ class RuntimeConfig:
     trajectory: TrajectoryConfig = param(default_factory=TrajectoryConfig, doc="joint trajectory shaping")
     registration: RegistrationConfig = param(default_factory=RegistrationConfig,
                                              doc="online pose correction (registration to the growing model)")
+    security: NodeSecurity | None = param(None, doc="bus authentication (mutual TLS through the "
+                                                    "router, docs/security.md); absent: open bus")
 
     def __post_init__(self) -> None:
         if abs(self.trajectory.dt * self.control.rate_hz - 1.0) > 1e-9:
@@ -190,6 +198,8 @@ def load_runtime_config(path: str | Path | None = None) -> RuntimeConfig:
             (e.g. the safety box is not the workspace box).
     """
     cfg = load_toml(RuntimeConfig, CONFIG_DIR / "twin.toml" if path is None else path)
+    if cfg.security is not None and path is not None:
+        cfg = replace(cfg, security=resolve_security_paths(cfg.security, Path(path).parent))
     try:
         check_consistency(cfg.safety, cfg.workspace, cfg.trajectory.limits)
     except ConfigError as exc:

@@ -27,7 +27,9 @@ stamps only), so this changes nothing but the recorded publish times.
 Fault injection (tests, demonstrations): the query ``<ns>/twin/inject`` with a ``std_msgs/String``
 payload ``pause_depth`` / ``resume_depth`` (the scanner keeps its liveliness but sends no frames)
 or ``scanner_off`` / ``scanner_on`` (the scanner driver stops and drops its liveliness token, or
-starts again) answers with a ``std_msgs/String`` naming what it did. ``--realtime-priority N``
+starts again) answers with a ``std_msgs/String`` naming what it did. On a hardened bus
+(``--security FILE`` with the ``twin`` role) the ACL grants that query to nobody: no stranger can
+inject faults. The twin's driver subscribes to ``runtime/estop`` and brakes on its own. ``--realtime-priority N``
 runs the arm's 1 kHz driver thread under SCHED_FIFO, so the simulated robot keeps its rate on a
 busy host.
 """
@@ -49,7 +51,9 @@ import numpy as np
 from oralscan.drivers import bus, protocol
 from oralscan.drivers.fr3.driver import FR3Driver
 from oralscan.drivers.fr3.driver_config import DriverConfig
+from oralscan.drivers.config import ConfigError
 from oralscan.drivers.protocol import Keys, ProtocolError, ToothCoverage
+from oralscan.drivers.secure_bus import add_security_arguments, load_security_file, plan_bus
 from oralscan.drivers.scanner.driver import ScannerDriver
 from oralscan.drivers.scanner.source import DepthSource, Intrinsics
 from oralscan.runtime.kinematics import Kinematics
@@ -420,6 +424,7 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0, help="scanner noise seed")
     p.add_argument("--realtime-priority", type=int, default=0, metavar="N",
                    help="SCHED_FIFO priority of the arm's 1 kHz driver thread (0: normal scheduling)")
+    add_security_arguments(p)
     return p
 
 
@@ -432,6 +437,12 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     if not 0 <= args.realtime_priority <= 99:
         print(f"oralscan-twin: --realtime-priority {args.realtime_priority} must be 0..99", file=sys.stderr)
+        return 2
+    try:
+        plan = plan_bus("oralscan-twin", load_security_file(args.security) if args.security else None,
+                        ("twin",), listen=args.listen, connect=args.connect, mode="peer")
+    except ConfigError as exc:
+        print(f"oralscan-twin: {exc}", file=sys.stderr)
         return 2
     keys = Keys(args.namespace)
     T_world_jaw = np.eye(4)
@@ -449,7 +460,7 @@ def main(argv: list[str] | None = None) -> int:
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
     signal.signal(signal.SIGINT, lambda *_: stop.set())
-    with bus.open_session(listen=args.listen, connect=args.connect) as session:
+    with plan.open() as session:
         driver = FR3Driver(session, arm, DriverConfig(realtime_priority=args.realtime_priority),
                            keys=keys, clock=clock.now)
         scan_switch = _ScannerSwitch(session, source, keys)

@@ -1,4 +1,4 @@
-"""The FR3 driver against the injected FakeRobot, over real Zenoh loopback sessions (ports 7463–7469).
+"""The FR3 driver against the injected FakeRobot, over real Zenoh loopback sessions (ports 7462–7469, 7641–7642).
 
 The fake paces its reads to the wall clock like the arm (1 kHz), checks every command against
 libfranka's limits (a violation would latch a reflex fault) and records every ``writeOnce``.
@@ -454,3 +454,57 @@ def test_one_commander_at_a_time_foreign_commands_are_refused_and_reported():
         assert _wait(lambda: (stranger.put(p.joint_state(time.time_ns(), Q0, np.zeros(7))),
                               driver.status_message().commander == stranger.source_id)[1])
         assert not driver.fault_latched
+
+
+def test_estop_brakes_the_arm_on_its_own_while_a_stranger_commands():
+    """The driver subscribes to runtime/estop itself: an e-stop while a stranger streams commands
+    (open bus, no runtime at all) brakes the arm within the brake profile, and nothing the
+    stranger sends afterwards moves it (0 further motion); a release lets commands apply again."""
+    robot = FakeRobot(Q0, realtime=True)
+    far = Q0 + np.array([0.4, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0])
+    with _rig(7641, robot) as (driver, b):
+        stranger = bus.Publisher(b, KEYS.joint_command, p.JOINT_STATE)
+        estop = bus.Publisher(b, KEYS.estop, p.ESTOP)
+        _stream(stranger, lambda t: far, 0.3)       # the stranger has the arm moving
+        assert driver.stats.commands_applied > 0 and np.abs(robot.writes[-1] - Q0).max() > 1e-3
+        estop.put(p.make(p.ESTOP, header=p.header(time.time_ns(), ""), engaged=True,
+                         source="test", reason="stranger"))
+        assert _wait(lambda: driver.estopped)
+        applied = driver.stats.commands_applied
+        _stream(stranger, lambda t: far, 2.5)        # keeps commanding through the e-stop
+        stats = driver.stats
+        assert stats.commands_applied == applied and stats.commands_estopped > 100
+        assert stats.estops == 1 and "estop" in driver.status_message().active_errors
+        # braked to rest within the brake time, then 0 further motion while the stranger streams
+        rest = robot.writes[-1].copy()
+        _stream(stranger, lambda t: far, 0.5)
+        np.testing.assert_array_equal(robot.writes[-500:], np.broadcast_to(rest, (500, 7)))
+        assert np.abs(rest - far).max() > 0.05      # it stopped short of the stranger's target
+        estop.put(p.make(p.ESTOP, header=p.header(time.time_ns(), ""), engaged=False,
+                         source="test", reason="released"))
+        assert _wait(lambda: not driver.estopped)
+        assert _wait(lambda: (stranger.put(p.joint_state(time.time_ns(), rest, np.zeros(7))),
+                              driver.stats.commands_applied > applied)[1])
+        assert not driver.fault_latched
+
+
+def test_commands_stamped_beyond_the_tolerance_of_the_host_clock_are_rejected():
+    """A future stamp (which would win the stamp order) and a replayed old one are counted as
+    stale and never applied; commands stamped now still apply afterwards."""
+    robot = FakeRobot(Q0, realtime=True)
+    cfg = from_dict(DriverConfig, {"command_stamp_tolerance": 0.5})
+    moved = Q0 + 0.1
+    with _rig(7642, robot, cfg) as (driver, b):
+        pub = bus.Publisher(b, KEYS.joint_command, p.JOINT_STATE)
+        assert _wait(lambda: (pub.put(p.joint_state(time.time_ns(), Q0, np.zeros(7))),
+                              driver.stats.commands_applied > 0)[1])
+        applied = driver.stats.commands_applied
+        for n, skew in enumerate((3600 * 10**9, 2 * 10**9, -2 * 10**9, -3600 * 10**9), 1):
+            pub.put(p.joint_state(time.time_ns() + skew, moved, np.zeros(7)))
+            assert _wait(lambda: driver.stats.commands_stale >= n)
+        assert driver.stats.commands_applied == applied
+        np.testing.assert_allclose(robot.writes[-1], Q0, atol=1e-9)
+        assert _wait(lambda: (pub.put(p.joint_state(time.time_ns(), Q0, np.zeros(7))),
+                              driver.stats.commands_applied > applied)[1])
+    with pytest.raises(ConfigError, match="command_stamp_tolerance"):
+        from_dict(DriverConfig, {"command_stamp_tolerance": 0.0})

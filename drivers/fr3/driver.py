@@ -2,7 +2,8 @@
 
 ::
 
-    oralscan-fr3-driver --robot-ip 172.16.0.2 --connect tcp/127.0.0.1:7447
+    oralscan-fr3-driver --robot-ip 172.16.0.2 --security /etc/oralscan/pki/arm_driver.toml
+    oralscan-fr3-driver --robot-ip 172.16.0.2 --connect tcp/127.0.0.1:7447 --insecure-open-bus
     oralscan-fr3-driver --robot-ip 172.16.0.2 --config my_driver.toml --namespace lab1
 
 :class:`FR3Driver` runs one control thread (:meth:`FR3Driver.run`, or :meth:`~FR3Driver.start` /
@@ -42,7 +43,20 @@ counts as the publisher ``anonymous``) and rejects commands from any other publi
 the streamer has braked to rest long before) or a new motion starts. ``ArmStatus`` names the
 commander, so the runtime faults when the driver follows anyone else or refuses foreign commands.
 This catches a second runtime or a stray tool on the key; it is not security (source ids can be
-forged): access control (drivers/security.py) keeps strangers off ``joint_command``.
+forged): access control (drivers/security.py) keeps strangers off ``joint_command``: on a hardened
+bus the router lets only the ``runtime`` certificate put on it, so the commander is bound to that
+TLS identity and a forged Zenoh id of another identity is dropped before it reaches the driver.
+A command stamped further than ``command_stamp_tolerance`` from the host clock at receipt (ahead,
+which would win the stamp order, or behind: a replay) is rejected and counted in
+``commands_stale``.
+
+E-stop: the driver subscribes to ``<ns>/runtime/estop`` itself and brakes without the runtime.
+An engaged e-stop (or an e-stop sample that cannot be decoded: fail safe) drops the held
+setpoint, so the streamer brakes to rest on its jerk-limited profile and holds; every command
+that arrives while it is engaged is discarded (``commands_estopped``) whoever sent it, and
+``ArmStatus.active_errors`` lists ``estop``. A release (``engaged = false``, stamped within the
+tolerance) ends the hold; the next command starts a new commander. Who may e-stop is the ACL's
+business (operators only on a hardened bus).
 
 Faults: a libfranka ``ControlException`` (reflex, aborted motion), ``NetworkException`` or a
 refused start latches a fault. The motion is over (libfranka stops the arm itself on a reflex);
@@ -84,6 +98,7 @@ from oralscan.drivers.fr3.robot_interface import (
 )
 from oralscan.drivers.fr3.streamer import JointStreamer
 from oralscan.drivers.protocol import Keys, ProtocolError
+from oralscan.drivers.secure_bus import add_security_arguments, load_security_file, plan_bus
 
 __all__ = ["BusClock", "DriverStats", "FR3Driver", "main"]
 
@@ -126,6 +141,9 @@ class DriverStats:
     commands_applied: int = 0     #: setpoints handed to the streamer
     commands_rejected: int = 0    #: malformed, out of range, out of order or foreign
     commands_foreign: int = 0     #: of those: sent by another publisher than the commander
+    commands_stale: int = 0       #: of those: stamped beyond ``command_stamp_tolerance`` of the host clock
+    commands_estopped: int = 0    #: commands discarded while the e-stop was engaged
+    estops: int = 0               #: e-stop engagements received on ``runtime/estop``
     faults: int = 0               #: faults latched
     recoveries: int = 0           #: successful recoveries
     recoveries_failed: int = 0    #: recovery queries that left the fault latched
@@ -167,6 +185,9 @@ class FR3Driver:
         self._clock = clock
         self._bus_clock = BusClock(cfg.clock_drift)
         self._commands: bus.LatestSlot[bus.Received] = bus.LatestSlot()
+        self._estop_slot: bus.LatestSlot[bus.Received] = bus.LatestSlot()
+        self._estop_seq = 0
+        self._estopped = False
         self._queries: bus.RingBuffer[zenoh.Query] = bus.RingBuffer(8)
         self._stop = threading.Event()
         self._ready = threading.Event()
@@ -204,6 +225,11 @@ class FR3Driver:
         return self._fault_text
 
     @property
+    def estopped(self) -> bool:
+        """Whether the bus e-stop is engaged (the arm brakes and holds; commands are discarded)."""
+        return self._estopped
+
+    @property
     def moving(self) -> bool:
         """Whether a joint position control is running (commands are applied)."""
         return self._control is not None
@@ -215,6 +241,8 @@ class FR3Driver:
         errors = tuple(st.current_errors) if st is not None else ()
         if self._fault:
             errors += tuple(e for e in self._fault_errors if e not in errors)
+        if self._estopped:
+            errors += ("estop",)
         return protocol.make(
             protocol.ARM_STATUS, header=protocol.header(stamp, ""),
             robot_mode=int(st.robot_mode) if st is not None else 0, active_errors=list(errors),
@@ -270,6 +298,7 @@ class FR3Driver:
         self._status_pub = bus.Publisher(session, keys.arm_status, protocol.ARM_STATUS)
         handles: list[Any] = [
             bus.subscribe(session, keys.joint_command, protocol.JOINT_STATE, self._commands.put),
+            bus.subscribe(session, keys.estop, protocol.ESTOP, self._estop_slot.put),
             session.declare_queryable(keys.arm_recover, self._queries.put),
         ]
         try:
@@ -348,7 +377,10 @@ class FR3Driver:
             if self._seed:
                 self.streamer.reset(state.q_d)
                 self._seed = False
-            self._take_command(state.time_ns)
+            if self._poll_estop():
+                self._discard_commands()
+            else:
+                self._take_command(state.time_ns)
             sample = self.streamer.cycle(state.time_ns)
         except (ValueError, RuntimeError) as exc:  # q_d outside the limits, or ruckig failed
             self._abandon_motion(f"streamer: {exc}")
@@ -381,6 +413,7 @@ class FR3Driver:
             self._stop.wait(self.config.reconnect_backoff)
             return
         self._stats.idle_reads += 1
+        self._poll_estop()
         self._drain_commands()
         self._after_read(state, self._clock())
 
@@ -410,6 +443,46 @@ class FR3Driver:
         self._stats.commands_received += seq - self._cmd_seq
         self._cmd_seq = seq
 
+    def _poll_estop(self) -> bool:
+        """Take the newest ``runtime/estop`` sample (if any) and return whether the e-stop is
+        engaged. Engaging drops the streamer's setpoint (it brakes at once)."""
+        got = self._estop_slot.get_newer(self._estop_seq)
+        if got is None:
+            return self._estopped
+        self._estop_seq, received = got
+        try:
+            msg = received.decode()
+            engaged = bool(msg.engaged)
+            stamp = protocol.stamp_ns(msg)
+            what = f"from {msg.source or received.source or 'anonymous'}: {msg.reason}"
+        except ProtocolError as exc:  # fail safe: an e-stop that cannot be read is engaged
+            engaged, stamp, what = True, received.recv_ns, f"undecodable e-stop sample ({exc})"
+        tolerance_ns = int(self.config.command_stamp_tolerance * 1e9)
+        if engaged and not self._estopped:
+            self._estopped = True
+            self._stats.estops += 1
+            self.streamer.clear_setpoint()
+            self._commander = None
+            _log.warning("e-stop engaged %s: braking, commands discarded", what)
+            self._publish_status()
+        elif not engaged and self._estopped:
+            if abs(stamp - received.recv_ns) > tolerance_ns:
+                _log.warning("e-stop release %s ignored: stamp %d ns is %.3f s from the host clock",
+                             what, stamp, (stamp - received.recv_ns) * 1e-9)
+            else:
+                self._estopped = False
+                self._commander = None
+                self._last_cmd_stamp = -1
+                _log.info("e-stop released %s", what)
+                self._publish_status()
+        return self._estopped
+
+    def _discard_commands(self) -> None:
+        seq = self._commands.seq
+        if seq > self._cmd_seq:
+            self._stats.commands_estopped += seq - self._cmd_seq
+        self._drain_commands()
+
     def _reject(self, why: str) -> None:
         self._stats.commands_rejected += 1
         n = self._stats.commands_rejected
@@ -428,6 +501,12 @@ class FR3Driver:
             _check_command(q, dq)
         except ProtocolError as exc:
             self._reject(str(exc))
+            return
+        skew_ns = stamp - received.recv_ns
+        if abs(skew_ns) > int(self.config.command_stamp_tolerance * 1e9):
+            self._stats.commands_stale += 1
+            self._reject(f"stamp {stamp} ns is {skew_ns * 1e-9:+.3f} s from the host clock at "
+                         f"receipt (tolerance {self.config.command_stamp_tolerance} s)")
             return
         source = received.source or "anonymous"
         follows = self._commander is not None and (
@@ -546,6 +625,7 @@ def _parser() -> argparse.ArgumentParser:
     ap.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
                     help="Zenoh endpoint to connect to; repeatable")
     ap.add_argument("--mode", default="peer", choices=("peer", "client"), help="Zenoh mode")
+    add_security_arguments(ap, real_arm=True)
     return ap
 
 
@@ -556,12 +636,17 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         config = load_driver_config(args.config)
         keys = Keys(args.namespace)
+        plan = plan_bus("oralscan-fr3-driver",
+                        load_security_file(args.security) if args.security else None,
+                        ("arm_driver",), listen=args.listen, connect=args.connect, mode=args.mode,
+                        real_arm=True, insecure=args.insecure_open_bus)
         robot = PylibfrankaRobot(args.robot_ip, realtime=config.realtime,
                                  controller_mode=config.controller_mode)
     except (ConfigError, ProtocolError, ImportError, RobotError, ValueError) as exc:
         print(f"oralscan-fr3-driver: error: {exc}", file=sys.stderr)
         return 2
-    with bus.open_session(listen=args.listen, connect=args.connect, mode=args.mode) as session:
+    _log.info("bus: %s", plan.describe())
+    with plan.open() as session:
         driver = FR3Driver(session, robot, config, keys)
         previous = {sig: signal.signal(sig, lambda *_: driver.request_stop())
                     for sig in (signal.SIGINT, signal.SIGTERM)}

@@ -86,6 +86,8 @@ class DriverConfig:
                                      doc="wait between read attempts while the connection is down")
     commander_timeout: float = param(0.5, lo=0.05, hi=10.0, unit="s",
                                      doc="follow another joint_command publisher only after the current one is silent this long (robot time)")
+    command_stamp_tolerance: float = param(0.5, lo=0.01, hi=60.0, unit="s",
+                                           doc="reject a joint_command stamped further than this from this host's clock at receipt (future or past; the bus clock is the host clock)")
     brake_timeout: float = param(2.0, lo=0.1, hi=10.0, unit="s",
                                  doc="on shutdown, brake for at most this long (robot time) before ending the motion")
 

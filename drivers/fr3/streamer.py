@@ -96,6 +96,12 @@ class JointStreamer:
             self._setpoint = None
         self.mode = StreamerMode.IDLE
 
+    def clear_setpoint(self) -> None:
+        """Forget the held setpoint (thread-safe): from the next :meth:`cycle` the follower
+        brakes to rest with its own jerk-limited profile and then holds (e-stop)."""
+        with self._lock:
+            self._setpoint = None
+
     def set_setpoint(self, q: np.ndarray, dq: np.ndarray | None, stamp_ns: int) -> bool:
         """Offer a setpoint (thread-safe; call from the bus callback).
 

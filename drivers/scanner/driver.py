@@ -38,6 +38,7 @@ import zenoh
 
 from oralscan.drivers import bus, protocol
 from oralscan.drivers.protocol import Keys, ProtocolError
+from oralscan.drivers.secure_bus import add_security_arguments, load_security_file, plan_bus
 
 from .mcap_reader import RecordingError
 from .source import DepthSource, SourceError, load_source, parse_source_args
@@ -216,6 +217,7 @@ def _parser() -> argparse.ArgumentParser:
                     help="never drop frames: the source waits for the publisher")
     ap.add_argument("--wait-subscriber", type=float, default=0.0, metavar="SECONDS",
                     help="wait up to SECONDS for a depth subscriber before streaming")
+    add_security_arguments(ap)
     return ap
 
 
@@ -230,11 +232,14 @@ def main(argv: Sequence[str] | None = None) -> int:
             kwargs["speed"] = args.speed
         if args.source.startswith("replay:"):
             kwargs.setdefault("namespace", args.namespace)
+        plan = plan_bus("oralscan-scanner-driver",
+                        load_security_file(args.security) if args.security else None,
+                        ("scanner_driver",), listen=args.listen, connect=args.connect, mode=args.mode)
         source = load_source(args.source, **kwargs)
     except (SourceError, ProtocolError, ValueError) as exc:
         print(f"oralscan-scanner-driver: error: {exc}", file=sys.stderr)
         return 2
-    with bus.open_session(listen=args.listen, connect=args.connect, mode=args.mode) as session:
+    with plan.open() as session:
         driver = ScannerDriver(session, source, keys, args.node, drop_when_lagging=not args.no_drop,
                                wait_for_subscriber_s=args.wait_subscriber)
         previous = {sig: signal.signal(sig, lambda *_: driver.stop())
