@@ -51,7 +51,8 @@ class PKIError(RuntimeError):
 def _openssl(args: list[str], cwd: Path) -> None:
     try:
         done = subprocess.run(["openssl", *args], cwd=cwd, capture_output=True, text=True,
-                              timeout=_OPENSSL_TIMEOUT_S, stdin=subprocess.DEVNULL)
+                              timeout=_OPENSSL_TIMEOUT_S, stdin=subprocess.DEVNULL,
+                              start_new_session=True)
     except subprocess.TimeoutExpired:
         raise PKIError(f"openssl {args[0]} did not finish within {_OPENSSL_TIMEOUT_S} s") from None
     if done.returncode != 0:

@@ -36,7 +36,7 @@ def exec_start(cp: configparser.ConfigParser) -> list[str]:
 
 def test_every_unit_is_present():
     assert sorted(p.name for p in UNITS.iterdir() if p.suffix in (".service", ".target")) == [
-        "oralscan-fr3-driver.service", "oralscan-runtime@.service",
+        "oralscan-fr3-driver.service", "oralscan-router.service", "oralscan-runtime@.service",
         "oralscan-scanner-driver.service", "oralscan.target"]
 
 
