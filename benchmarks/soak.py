@@ -205,7 +205,8 @@ def main() -> int:
     time.sleep(3.0)  # the twin's first seconds have long pauses
     runtime = subprocess.Popen(
         [str(Path(sys.executable).parent / "oralscan-runtime"), "--robot", "fr3", "--config",
-         str(_config(work / "runtime.toml", endpoint, args.horizon, args.shipped_staleness)), "--runs", str(runs), "--quiet"],
+         str(_config(work / "runtime.toml", endpoint, args.horizon, args.shipped_staleness)), "--runs", str(runs), "--quiet",
+         "--insecure-open-bus"],  # the twin on loopback: an open bus
         stdout=logs[1], stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, preexec_fn=_die_with_parent)
     obs = Observer(hub, keys)
     watcher.wait("runtime", timeout_s=60)

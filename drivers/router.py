@@ -45,6 +45,7 @@ import zenoh
 
 from oralscan.drivers import bus
 from oralscan.drivers.config import ConfigError, load_toml, param
+from oralscan.drivers.sd_notify import Notifier
 from oralscan.drivers.security import (RouterSecurity, load_access_control, load_node_security,
                                        write_router_config)
 
@@ -99,8 +100,6 @@ def _parser() -> argparse.ArgumentParser:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of ``oralscan-router``."""
-    from oralscan.runtime.sd_notify import Notifier
-
     args = _parser().parse_args(argv)
     try:
         router, security = load_router(args.config)

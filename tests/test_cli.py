@@ -78,7 +78,7 @@ def test_once_without_drivers_exits_1(tmp_path, capsys):
     port = cli.free_port()
     cfg = _config(tmp_path, "[safety.staleness]\nliveliness_grace_s = 0.3\n", base="fr3.toml")
     rc, err = _run(["--robot", "fr3", "--once", "--config", str(cfg), "--runs", str(tmp_path),
-                    "--listen", bus.endpoint(port), "--quiet"], capsys)
+                    "--listen", bus.endpoint(port), "--quiet", "--insecure-open-bus"], capsys)
     assert rc == 1
     assert "did not come up" in err
     runs = list(tmp_path.glob("*/runtime_summary.json"))

@@ -135,7 +135,8 @@ class RuntimeProcess:
         run_root.mkdir(parents=True, exist_ok=True)
         if fault_policy is None:
             cmd = [str(VENV_BIN / "oralscan-runtime"), "--robot", "fr3", "--config", str(config), "--once",
-                   "--runs", str(run_root), "--horizon", str(horizon), "--quiet"]
+                   "--runs", str(run_root), "--horizon", str(horizon), "--quiet",
+                   "--insecure-open-bus"]  # the twin on a loopback bench: an open bus
             if policy is not None:
                 cmd += ["--policy", str(policy)]
         else:
