@@ -33,7 +33,7 @@ import sys
 from pathlib import Path
 from typing import Sequence
 
-from oralscan.drivers.security import _NAME_RE, tls_endpoint
+from oralscan.drivers.security import ROLES, AccessControlConfig, tls_endpoint
 
 __all__ = ["make_pki", "main", "NODE_ROLES"]
 
@@ -85,14 +85,14 @@ def _security_toml(name: str, role: str, router: str) -> str:
             f'router = ["{router}"]          # the router this node connects to\n')
 
 
-def _router_toml(listen: str, roles: dict[str, list[str]]) -> str:
+def _router_toml(listen: str, roles: dict[str, list[str]], namespace: str) -> str:
     lines = ["# OralScan Zenoh router (made by oralscan-pki): oralscan-router --config router.toml",
              "[router]", f'listen = ["{listen}"]', "",
              "[security]", 'identity = "certificate"', 'transport = "tls"',
              'root_ca_certificate = "ca.pem"', 'certificate = "router.pem"',
              'private_key = "router.key"', "",
-             "[access_control]", 'namespace = "oralscan"', 'identity = "certificate"']
-    for role in ("runtime", "arm_driver", "scanner_driver", "twin", "operator", "monitor"):
+             "[access_control]", f'namespace = "{namespace}"', 'identity = "certificate"']
+    for role in ROLES:
         names = ", ".join(f'"{n}"' for n in roles.get(role, []))
         lines.append(f"{role} = [{names}]")
     return "\n".join(lines) + "\n"
@@ -122,9 +122,7 @@ def make_pki(out: str | Path, hosts: Sequence[str] = (), operators: Sequence[str
     if (out / "ca.pem").exists():
         raise PKIError(f"{out} already holds a PKI (ca.pem); choose another --out")
     ops = [f"operator-{o}" for o in operators] or ["operator"]
-    for name in ops:
-        if not _NAME_RE.match(name):
-            raise ValueError(f"operator name {name!r} must be 1-64 letters, digits or '_.@-'")
+    AccessControlConfig(namespace=namespace, operator=tuple(ops))  # ValueError names a bad one
     router_ep = tls_endpoint(port, hosts[0] if hosts else "localhost")
     out.mkdir(parents=True, exist_ok=True)
     os.chmod(out, 0o700)
@@ -151,8 +149,7 @@ def make_pki(out: str | Path, hosts: Sequence[str] = (), operators: Sequence[str
     for name, role in NODE_ROLES.items():
         roles.setdefault(role, []).append(name)
     listen = tls_endpoint(port, "127.0.0.1" if not hosts else "0.0.0.0")
-    text = _router_toml(listen, roles).replace('namespace = "oralscan"', f'namespace = "{namespace}"')
-    (out / "router.toml").write_text(text)
+    (out / "router.toml").write_text(_router_toml(listen, roles, namespace))
     return out
 
 

@@ -46,8 +46,8 @@ import zenoh
 from oralscan.drivers import bus
 from oralscan.drivers.config import ConfigError, load_toml, param
 from oralscan.drivers.sd_notify import Notifier
-from oralscan.drivers.security import (RouterSecurity, load_access_control, load_node_security,
-                                       write_router_config)
+from oralscan.drivers.security import (ROLES, RouterSecurity, load_access_control,
+                                       load_node_security, write_router_config)
 
 __all__ = ["RouterConfig", "load_router", "main"]
 
@@ -122,8 +122,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             return 2
         try:
             subjects = ", ".join(f"{r}={list(security.access.identities(r))}"
-                                 for r in ("runtime", "arm_driver", "scanner_driver", "twin",
-                                           "operator", "monitor") if security.access.identities(r))
+                                 for r in ROLES if security.access.identities(r))
             print(f"oralscan-router: listening on {list(listen)}, ACL deny by default; {subjects}",
                   flush=True)
             notifier.ready(f"listening on {', '.join(listen)}")

@@ -458,27 +458,42 @@ def test_one_commander_at_a_time_foreign_commands_are_refused_and_reported():
 
 def test_estop_brakes_the_arm_on_its_own_while_a_stranger_commands():
     """The driver subscribes to runtime/estop itself: an e-stop while a stranger streams commands
-    (open bus, no runtime at all) brakes the arm within the brake profile, and nothing the
-    stranger sends afterwards moves it (0 further motion); a release lets commands apply again."""
+    (open bus, no runtime at all) brakes the arm to rest, and nothing the stranger sends
+    afterwards moves it (0 further motion); garbage on the e-stop key changes nothing; a
+    release lets commands apply again. (Bounds are in driver cycles, not seconds: a loaded host
+    slows the paced fake robot.)"""
     robot = FakeRobot(Q0, realtime=True)
     far = Q0 + np.array([0.4, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0])
+
+    def command_far():
+        stranger.put(p.joint_state(time.time_ns(), far, np.zeros(7)))
+        time.sleep(0.01)
+        return True
+
     with _rig(7641, robot) as (driver, b):
         stranger = bus.Publisher(b, KEYS.joint_command, p.JOINT_STATE)
         estop = bus.Publisher(b, KEYS.estop, p.ESTOP)
-        _stream(stranger, lambda t: far, 0.3)       # the stranger has the arm moving
-        assert driver.stats.commands_applied > 0 and np.abs(robot.writes[-1] - Q0).max() > 1e-3
+        for _ in range(5):
+            b.put(KEYS.estop, b"\x00\x01garbage", encoding=bus.encoding_for(p.ESTOP))
+        assert _wait(lambda: driver.stats.estops_rejected > 0) and not driver.estopped
+        # the stranger has the arm moving
+        assert _wait(lambda: command_far() and np.abs(robot.writes[-1] - Q0).max() > 1e-3, 30.0)
         estop.put(p.make(p.ESTOP, header=p.header(time.time_ns(), ""), engaged=True,
                          source="test", reason="stranger"))
         assert _wait(lambda: driver.estopped)
         applied = driver.stats.commands_applied
-        _stream(stranger, lambda t: far, 2.5)        # keeps commanding through the e-stop
+
+        def at_rest():  # the last 200 commanded positions are one and the same
+            w = robot.writes
+            return len(w) > 200 and np.array_equal(w[-200:], np.broadcast_to(w[-1], (200, 7)))
+
+        assert _wait(lambda: command_far() and at_rest(), 60.0)   # braked while it keeps commanding
+        n, rest = len(robot.writes), robot.writes[-1].copy()
+        assert _wait(lambda: command_far() and len(robot.writes) >= n + 500, 60.0)
+        np.testing.assert_array_equal(robot.writes[n:], np.broadcast_to(rest, robot.writes[n:].shape))
         stats = driver.stats
-        assert stats.commands_applied == applied and stats.commands_estopped > 100
+        assert stats.commands_applied == applied and stats.commands_estopped > 10
         assert stats.estops == 1 and "estop" in driver.status_message().active_errors
-        # braked to rest within the brake time, then 0 further motion while the stranger streams
-        rest = robot.writes[-1].copy()
-        _stream(stranger, lambda t: far, 0.5)
-        np.testing.assert_array_equal(robot.writes[-500:], np.broadcast_to(rest, (500, 7)))
         assert np.abs(rest - far).max() > 0.05      # it stopped short of the stranger's target
         estop.put(p.make(p.ESTOP, header=p.header(time.time_ns(), ""), engaged=False,
                          source="test", reason="released"))

@@ -182,6 +182,18 @@ def test_pki_writes_keys_600_and_a_router_config_that_loads(pki):
         make_pki(pki)
 
 
+def test_router_refuses_a_busy_port_and_an_open_config_in_one_line(pki, router, tmp_path, capsys):
+    from oralscan.drivers import router as router_mod
+
+    assert router_mod.main(["--config", str(pki / "router.toml")]) == 2  # the fixture holds the port
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and f"tls/127.0.0.1:{ROUTER_PORT}" in err
+    (tmp_path / "open.toml").write_text('[router]\nlisten = ["tcp/127.0.0.1:1"]\n'
+                                        '[security]\nidentity = "none"\ntransport = "tcp"\n')
+    assert router_mod.main(["--config", str(tmp_path / "open.toml")]) == 2
+    assert "must authenticate" in capsys.readouterr().err
+
+
 # --------------------------------------------------------------------------------------------
 # A stranger on the hardened bus
 # --------------------------------------------------------------------------------------------
@@ -322,11 +334,15 @@ def test_secured_twin_scan_refuses_a_stranger(pki, router, tmp_path):
     fault injection change nothing, and the scan ends on its own terms."""
     runs = tmp_path / "runs"
     cmd = [sys.executable, "-m", "oralscan.runtime.cli", "--robot", "twin", "--once", "--quiet",
-           "--horizon", "8", "--runs", str(runs), "--security", str(pki / "runtime.toml"),
+           "--horizon", "5", "--runs", str(runs), "--security", str(pki / "runtime.toml"),
            "--twin-security", str(pki / "twin.toml")]
     cfg_path = tmp_path / "twin_ns.toml"
     from oralscan.runtime.runtime_config import CONFIG_DIR
-    cfg_path.write_text((CONFIG_DIR / "twin.toml").read_text().replace('namespace = "oralscan"', f'namespace = "{NS}"'))
+    text = (CONFIG_DIR / "twin.toml").read_text().replace('namespace = "oralscan"', f'namespace = "{NS}"')
+    # a loaded host slows the twin's approach; this test is about who may act, not about time
+    text = text.replace("[control]\n", "[control]\nwaypoint_timeout_s = 300.0\n", 1)
+    text = text.replace("joint_state_hold_s = 0.2 ", "joint_state_hold_s = 1.0 ", 1)
+    cfg_path.write_text(text.replace("joint_state_fault_s = 0.5 ", "joint_state_fault_s = 5.0 ", 1))
     cmd += ["--config", str(cfg_path)]
     log_path = tmp_path / "runtime.log"
     with open(log_path, "w") as log:

@@ -51,10 +51,11 @@ which would win the stamp order, or behind: a replay) is rejected and counted in
 ``commands_stale``.
 
 E-stop: the driver subscribes to ``<ns>/runtime/estop`` itself and brakes without the runtime.
-An engaged e-stop (or an e-stop sample that cannot be decoded: fail safe) drops the held
-setpoint, so the streamer brakes to rest on its jerk-limited profile and holds; every command
-that arrives while it is engaged is discarded (``commands_estopped``) whoever sent it, and
-``ArmStatus.active_errors`` lists ``estop``. A release (``engaged = false``, stamped within the
+An engaged e-stop drops the held setpoint, so the streamer brakes to rest on its jerk-limited
+profile and holds; every command that arrives while it is engaged is discarded
+(``commands_estopped``) whoever sent it, and ``ArmStatus.active_errors`` lists ``estop``. A
+sample that does not decode is rejected and counted (``estops_rejected``), as the runtime does,
+so garbage on the key changes nothing. A release (``engaged = false``, stamped within the
 tolerance) ends the hold; the next command starts a new commander. Who may e-stop is the ACL's
 business (operators only on a hardened bus).
 
@@ -144,6 +145,7 @@ class DriverStats:
     commands_stale: int = 0       #: of those: stamped beyond ``command_stamp_tolerance`` of the host clock
     commands_estopped: int = 0    #: commands discarded while the e-stop was engaged
     estops: int = 0               #: e-stop engagements received on ``runtime/estop``
+    estops_rejected: int = 0      #: ``runtime/estop`` samples that did not decode
     faults: int = 0               #: faults latched
     recoveries: int = 0           #: successful recoveries
     recoveries_failed: int = 0    #: recovery queries that left the fault latched
@@ -452,11 +454,12 @@ class FR3Driver:
         self._estop_seq, received = got
         try:
             msg = received.decode()
-            engaged = bool(msg.engaged)
-            stamp = protocol.stamp_ns(msg)
-            what = f"from {msg.source or received.source or 'anonymous'}: {msg.reason}"
-        except ProtocolError as exc:  # fail safe: an e-stop that cannot be read is engaged
-            engaged, stamp, what = True, received.recv_ns, f"undecodable e-stop sample ({exc})"
+        except ProtocolError as exc:  # malformed input: rejected and counted, as by the runtime
+            self._stats.estops_rejected += 1
+            _log.warning("e-stop sample rejected (%d so far): %s", self._stats.estops_rejected, exc)
+            return self._estopped
+        engaged, stamp = bool(msg.engaged), protocol.stamp_ns(msg)
+        what = f"from {msg.source or received.source or 'anonymous'}: {msg.reason}"
         tolerance_ns = int(self.config.command_stamp_tolerance * 1e9)
         if engaged and not self._estopped:
             self._estopped = True
