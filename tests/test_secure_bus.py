@@ -342,6 +342,7 @@ def test_secured_twin_scan_refuses_a_stranger(pki, router, tmp_path):
     # a loaded host slows the twin's approach; this test is about who may act, not about time
     text = text.replace("[control]\n", "[control]\nwaypoint_timeout_s = 300.0\n", 1)
     text = text.replace("joint_state_hold_s = 0.2 ", "joint_state_hold_s = 1.0 ", 1)
+    text = text.replace("step_timeout_s = 1.0", "step_timeout_s = 20.0", 1)
     cfg_path.write_text(text.replace("joint_state_fault_s = 0.5 ", "joint_state_fault_s = 5.0 ", 1))
     cmd += ["--config", str(cfg_path)]
     log_path = tmp_path / "runtime.log"
