@@ -347,7 +347,8 @@ class LockstepRollout:
         self.kinematics = kinematics or Kinematics()
         self.T_world_base = np.eye(4)
         self.T_world_jaw = T_world_jaw_for(jaw, cfg)
-        ref = reference or ReferenceSurfaces.from_jaw(jaw, spacing=cfg.reference_spacing)
+        ref = reference or ReferenceSurfaces.from_jaw(jaw, spacing=cfg.reference_spacing,
+                                                      scanner=cfg.scanner)
         self.reference = ref.transformed(self.T_world_jaw)
         self.tracker = CoverageTracker(self.reference, cfg.coverage)
         self.scanner = SimScanner(cfg.scanner)

@@ -36,6 +36,9 @@ class JawModel:
             buccal/labial, z along the crown axis toward the occlusal surface, x = y × z (mesial
             for quadrants 1 and 3, distal for 2 and 4; see ``anatomy.mesial_sign``).
         landmarks: named (3,) m points (e.g. ``"canine_tip_13"``); empty when unknown.
+        scanned: the mesh is an intraoral scan (a Teeth3DS file), so a scanner saw all of its
+            surface and the reference keeps all of it; False for procedural jaws, whose hidden
+            surface (contacts, below the gum line) the reference drops (``visibility.py``).
     """
 
     id: str
@@ -45,6 +48,7 @@ class JawModel:
     labels: np.ndarray
     tooth_frames: Mapping[int, np.ndarray] = field(default_factory=dict)
     landmarks: Mapping[str, np.ndarray] = field(default_factory=dict)
+    scanned: bool = False
 
     def __post_init__(self) -> None:
         if self.arch not in ("upper", "lower"):
@@ -103,4 +107,4 @@ class JawModel:
             id=new_id or self.id, arch=self.arch, vertices=self.vertices @ R.T + t,
             faces=self.faces, labels=self.labels,
             tooth_frames={k: T @ f for k, f in self.tooth_frames.items()},
-            landmarks={k: R @ p + t for k, p in self.landmarks.items()})
+            landmarks={k: R @ p + t for k, p in self.landmarks.items()}, scanned=self.scanned)

@@ -1,10 +1,14 @@
 """Reference surfaces of a jaw: what coverage, rewards and metrics are measured against.
 
 ``ReferenceSurfaces.from_jaw`` samples the mesh surface uniformly (area-weighted random points,
-then one point per ``spacing``-sized voxel and label), keeps only *exposed* samples (a scanner
-could see them: at least one of five rays — along the normal and four tilted 45° about it —
-travels ``clearance`` without hitting the mesh; this drops crown surface under the gum, gum
-inside crowns and closed contact areas), and annotates each sample with:
+then one point per ``spacing``-sized voxel and label). The candidates are the tooth samples and
+the gum within ``gum_band`` of one. A procedural jaw keeps only the candidates some scanner pose
+could see (``visibility.visible_views``: a free line of sight at the working distance within the
+incidence limit and room for the wand head, whatever the arm), which drops closed interproximal
+contacts, crown surface below the gum line and gum under the crowns' bulge; a scanned jaw
+(``jaw.scanned``, a Teeth3DS file) keeps every candidate, since a scanner saw all of its surface.
+Results are cached per jaw content and arguments (``_CACHE_SIZE`` jaws per process). The
+reference then annotates each sample with:
 
 - ``tooth``: FDI of the tooth it belongs to (tooth samples) or is adjacent to (gum samples);
 - ``is_gum``: tooth-adjacent gingiva, i.e. gum within ``gum_band`` of a tooth sample (farther
@@ -21,14 +25,20 @@ paper's S = S^teeth ∪ S^adj-gum.
 
 from __future__ import annotations
 
+import hashlib
+from collections import OrderedDict
 from dataclasses import dataclass
 from functools import cached_property
 
 import numpy as np
 import open3d as o3d
 
+from oralscan.drivers.fr3.description import ScannerMountConfig
+from oralscan.sim_twin.scanner import SimScannerConfig
+
 from . import anatomy
 from .model import JawModel
+from .visibility import VisibilityConfig, visible_views
 
 __all__ = ["ReferenceSurfaces", "REGIONS", "BUCCAL", "LINGUAL"]
 
@@ -51,6 +61,20 @@ def _vertex_normals(v: np.ndarray, f: np.ndarray) -> np.ndarray:
     return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-30)
 
 
+_CACHE: "OrderedDict[tuple, ReferenceSurfaces]" = OrderedDict()
+_CACHE_SIZE = 32      # jaws whose reference stays built in this process (≈ 1 MB each)
+
+
+def _jaw_digest(jaw: JawModel) -> str:
+    """SHA-1 of everything ``from_jaw`` reads from the jaw (mesh, labels, frames, id, scanned)."""
+    h = hashlib.sha1(f"{jaw.id}|{jaw.arch}|{jaw.scanned}".encode())
+    for a in (jaw.vertices, jaw.faces, jaw.labels):
+        h.update(a.tobytes())
+    for k in sorted(jaw.tooth_frames):
+        h.update(np.int64(k).tobytes() + jaw.tooth_frames[k].tobytes())
+    return h.hexdigest()
+
+
 def _nearest(base: np.ndarray, query: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(index (Q,), distance (Q,)) of each query point's nearest base point."""
     nns = o3d.core.nns.NearestNeighborSearch(o3d.core.Tensor(base))
@@ -70,6 +94,8 @@ class ReferenceSurfaces:
         is_gum: (S,) bool; region: (S,) int8 index into REGIONS (−1 gum); side: (S,) int8.
         tooth_ids: (K,) FDI numbers with at least one tooth sample, ascending.
         tooth_centres: (K, 3) m centroid of each tooth's samples.
+        n_hidden: candidate samples (tooth surface and gum within ``gum_band`` of it) that are
+            not reference because no scanner pose sees them (0 for scanned jaws).
     """
 
     jaw_id: str
@@ -83,20 +109,42 @@ class ReferenceSurfaces:
     side: np.ndarray
     tooth_ids: tuple[int, ...]
     tooth_centres: np.ndarray
+    n_hidden: int = 0
 
     @classmethod
-    def from_jaw(cls, jaw: JawModel, spacing: float = 0.0005, gum_band: float = 0.002,
-                 clearance: float = 0.001, seed: int = 0) -> "ReferenceSurfaces":
-        """Sample ``jaw`` (deterministic for the same arguments).
+    def from_jaw(cls, jaw: JawModel, spacing: float = 0.0005, gum_band: float = 0.002, seed: int = 0,
+                 visibility: VisibilityConfig | None = None, scanner: SimScannerConfig | None = None,
+                 mount: ScannerMountConfig | None = None) -> "ReferenceSurfaces":
+        """Sample ``jaw`` (deterministic for the same arguments; cached per jaw content).
 
         Args:
             spacing: voxel size of the sample grid (m); about one sample per spacing² of area.
             gum_band: gum farther than this from every tooth sample is not reference (m).
-            clearance: free path a ray must travel for a sample to count as exposed (m).
             seed: seed of the area-weighted sampling.
+            visibility: resolution of the visibility test for procedural jaws (default
+                ``VisibilityConfig()``); ``jaw.scanned`` jaws keep all their surface.
+            scanner: its incidence limit bounds the views (default ``SimScannerConfig()``).
+            mount: wand geometry and working distance (default ``ScannerMountConfig()``).
         """
         if not spacing > 0.0:
             raise ValueError(f"spacing must be > 0, got {spacing!r}")
+        vis = visibility or VisibilityConfig()
+        scn = scanner or SimScannerConfig()
+        mnt = mount or ScannerMountConfig()
+        key = (_jaw_digest(jaw), float(spacing), float(gum_band), int(seed), vis, scn, mnt)
+        hit = _CACHE.get(key)
+        if hit is not None:
+            _CACHE.move_to_end(key)
+            return hit
+        ref = cls._build(jaw, spacing, gum_band, seed, vis, scn, mnt)
+        _CACHE[key] = ref
+        while len(_CACHE) > _CACHE_SIZE:
+            _CACHE.popitem(last=False)
+        return ref
+
+    @classmethod
+    def _build(cls, jaw: JawModel, spacing: float, gum_band: float, seed: int, vis: VisibilityConfig,
+               scanner: SimScannerConfig, mount: ScannerMountConfig) -> "ReferenceSurfaces":
         v, f = jaw.vertices, jaw.faces.astype(np.int64)
         vn = _vertex_normals(v, f)
         e1, e2 = v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]]
@@ -117,48 +165,40 @@ class ReferenceSurfaces:
         _, first = np.unique(key, axis=0, return_index=True)
         first.sort()
         pts, nrm, lab = pts[first], nrm[first], lab[first]
-        keep = cls._exposed(v, f, pts, nrm, clearance)
+        if not np.any(lab != 0):
+            raise ValueError(f"jaw {jaw.id}: no tooth surface to sample")
+        # candidates: tooth samples and gum within gum_band of one
+        keep = cls._near_teeth(pts, lab, gum_band)
         pts, nrm, lab = pts[keep], nrm[keep], lab[keep]
-
+        n_candidates = len(pts)
+        if not jaw.scanned:
+            seen = visible_views(v, f, pts, nrm, vis, scanner, mount).visible
+            pts, nrm, lab = pts[seen], nrm[seen], lab[seen]
+            if not np.any(lab != 0):
+                raise ValueError(f"jaw {jaw.id}: no visible tooth surface to sample")
+            keep = cls._near_teeth(pts, lab, gum_band)     # gum near visible teeth only
+            pts, nrm, lab = pts[keep], nrm[keep], lab[keep]
         teeth = lab != 0
-        if not np.any(teeth):
-            raise ValueError(f"jaw {jaw.id}: no exposed tooth surface to sample")
-        gum_idx = np.nonzero(~teeth)[0]
         owner = lab.copy()
+        gum_idx = np.nonzero(~teeth)[0]
         if len(gum_idx):
-            near, dist = _nearest(pts[teeth], pts[gum_idx])
-            owner[gum_idx] = lab[teeth][near]
-            drop = gum_idx[dist > gum_band]
-            mask = np.ones(len(pts), dtype=bool)
-            mask[drop] = False
-            pts, nrm, lab, owner, teeth = pts[mask], nrm[mask], lab[mask], owner[mask], teeth[mask]
+            owner[gum_idx] = lab[teeth][_nearest(pts[teeth], pts[gum_idx])[0]]
         tooth_ids = tuple(int(t) for t in np.unique(lab[teeth]))
-        present = np.isin(owner, tooth_ids)
-        pts, nrm, owner, teeth = pts[present], nrm[present], owner[present], teeth[present]
         index = np.searchsorted(np.array(tooth_ids), owner).astype(np.int32)
         region, side = cls._regions(jaw, pts, nrm, owner, teeth)
         centres = np.array([pts[teeth & (owner == t)].mean(axis=0) for t in tooth_ids])
         return cls(jaw.id, float(spacing), _ro(pts), _ro(nrm), _ro(owner.astype(np.int32)),
-                   _ro(index), _ro(~teeth), _ro(region), _ro(side), tooth_ids, _ro(centres))
+                   _ro(index), _ro(~teeth), _ro(region), _ro(side), tooth_ids, _ro(centres),
+                   n_candidates - len(pts))
 
     @staticmethod
-    def _exposed(v: np.ndarray, f: np.ndarray, pts: np.ndarray, nrm: np.ndarray,
-                 clearance: float) -> np.ndarray:
-        scene = o3d.t.geometry.RaycastingScene()
-        scene.add_triangles(o3d.core.Tensor(v.astype(np.float32)), o3d.core.Tensor(f.astype(np.uint32)))
-        helper = np.where(np.abs(nrm[:, :1]) < 0.9, np.array([[1.0, 0.0, 0.0]]), np.array([[0.0, 1.0, 0.0]]))
-        t1 = np.cross(nrm, helper)
-        t1 /= np.linalg.norm(t1, axis=1, keepdims=True)
-        t2 = np.cross(nrm, t1)
-        c = np.sqrt(0.5)
-        dirs = [nrm] + [c * nrm + c * s * t for t in (t1, t2) for s in (1.0, -1.0)]
-        exposed = np.zeros(len(pts), dtype=bool)
-        origin = pts + 2e-6 * nrm
-        for d in dirs:
-            rays = np.concatenate([origin, d], axis=1).astype(np.float32)
-            t = scene.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy()
-            exposed |= t > clearance
-        return exposed
+    def _near_teeth(pts: np.ndarray, lab: np.ndarray, gum_band: float) -> np.ndarray:
+        """(S,) bool: tooth samples and gum samples within ``gum_band`` of a tooth sample."""
+        keep = lab != 0
+        gum_idx = np.nonzero(~keep)[0]
+        if len(gum_idx):
+            keep[gum_idx] = _nearest(pts[keep], pts[gum_idx])[1] <= gum_band
+        return keep
 
     @staticmethod
     def _regions(jaw: JawModel, pts, nrm, owner, teeth) -> tuple[np.ndarray, np.ndarray]:
@@ -187,6 +227,11 @@ class ReferenceSurfaces:
         return region, side
 
     @property
+    def hidden_fraction(self) -> float:
+        """Fraction of the candidate samples dropped as never visible (n_hidden / candidates)."""
+        return self.n_hidden / (self.n_hidden + self.size)
+
+    @property
     def size(self) -> int:
         """S: number of samples."""
         return len(self.points)
@@ -203,7 +248,7 @@ class ReferenceSurfaces:
         return ReferenceSurfaces(self.jaw_id, self.spacing, _ro(self.points @ R.T + t),
                                  _ro(self.normals @ R.T), self.tooth, self.tooth_index,
                                  self.is_gum, self.region, self.side, self.tooth_ids,
-                                 _ro(self.tooth_centres @ R.T + t))
+                                 _ro(self.tooth_centres @ R.T + t), self.n_hidden)
 
     @cached_property
     def neighbours(self) -> tuple[np.ndarray, np.ndarray]:
