@@ -6,23 +6,29 @@ The dataset's coordinate frame is undocumented, so by default (``frame="auto"``)
 moved into the jaw frame: +z the occlusal normal of the crowns (teeth stand out of the gum),
 +y toward the incisors, x = y × z, origin at the crowns' bounding-box centre. ``frame="as-is"``
 keeps the file's coordinates (only mm → m). Every file problem raises ``Teeth3DSError`` naming
-the file and the problem.
+the file and the problem. Mesh problems a file can carry without looking wrong (degenerate
+faces, faces wound inward or mixed, quadrants mirrored against the FDI labels) are repaired
+with a warning, or refused with ``repair=False`` (``mesh_repair``). A loaded file is
+``scanned``: its whole surface counts as reference.
 """
 
 from __future__ import annotations
 
 import json
+import logging
 from pathlib import Path
 
 import numpy as np
 
-from . import anatomy
+from . import anatomy, mesh_repair
 from .model import JawModel
 
 __all__ = ["Teeth3DSError", "load_teeth3ds", "export_teeth3ds", "estimate_jaw_axes",
            "estimate_tooth_frames"]
 
 _MM = 1e-3
+_MIRROR_FRACTION = 0.25   # more teeth than this fraction on the wrong side: mirrored or contradictory
+_LOG = logging.getLogger(__name__)
 
 
 class Teeth3DSError(ValueError):
@@ -175,24 +181,69 @@ def estimate_tooth_frames(vertices: np.ndarray, labels: np.ndarray, T_frame_jaw:
     return frames
 
 
-def load_teeth3ds(obj_path: str | Path, frame: str = "auto") -> JawModel:
-    """A Teeth3DS scan as a JawModel (metres, vertex order kept).
+def _repair(path: Path, vertices: np.ndarray, faces: np.ndarray, labels: np.ndarray,
+            repair: bool) -> tuple[np.ndarray, np.ndarray, np.ndarray, list[str]]:
+    """(vertices, faces, T_file_jaw, notes): degenerate faces dropped, winding made outward,
+    a mirrored quadrant layout reflected (``mesh_repair``); with ``repair=False`` any of these
+    raises instead. Vertices keep their order (labels are per vertex)."""
+    notes = []
+
+    def problem(text: str) -> None:
+        if not repair:
+            raise Teeth3DSError(f"{path}: {text} (load with repair=True to fix it)")
+        notes.append(text)
+
+    bad = mesh_repair.degenerate_faces(vertices, faces)
+    if np.any(bad):
+        if np.all(bad):
+            raise Teeth3DSError(f"{path}: every face is degenerate (zero area or a repeated vertex)")
+        problem(f"{int(bad.sum())} of {len(faces)} faces are degenerate (zero area or a repeated "
+                "vertex); dropped")
+        faces = faces[~bad]
+    T_file_jaw = estimate_jaw_axes(vertices, labels)
+    o = mesh_repair.orient_outward(vertices, faces, T_file_jaw[:3, 2])
+    if o.inward_components or o.mixed_components:
+        problem(f"{int(o.flipped.sum())} of {len(faces)} faces wound inward ({o.inward_components} "
+                f"of {o.components} connected pieces wound inward, {o.mixed_components} with mixed "
+                "winding); reversed to face outward")
+        faces = o.faces
+    agree = mesh_repair.side_agreement(vertices, labels, T_file_jaw)
+    wrong = sorted(t for t, ok in agree.items() if not ok)
+    if len(wrong) > _MIRROR_FRACTION * len(agree):
+        if len(wrong) < (1.0 - _MIRROR_FRACTION) * len(agree):
+            raise Teeth3DSError(f"{path}: teeth {wrong} lie on the side opposite to their FDI "
+                                f"quadrant and {sorted(set(agree) - set(wrong))} do not: the labels "
+                                "contradict the geometry")
+        problem(f"quadrants mirrored: all {len(wrong)} teeth lie on the side opposite to their FDI "
+                "quadrant (anatomy.side_sign); reflected about the sagittal plane")
+        vertices, faces = mesh_repair.reflect_x(vertices, faces, T_file_jaw)
+        T_file_jaw = estimate_jaw_axes(vertices, labels)
+    return vertices, faces, T_file_jaw, notes
+
+
+def load_teeth3ds(obj_path: str | Path, frame: str = "auto", repair: bool = True) -> JawModel:
+    """A Teeth3DS scan as a JawModel (metres, vertex order kept, ``scanned=True``).
 
     Args:
         obj_path: ``.../<ID>_<jaw>.obj``; its ``.json`` must sit beside it.
         frame: "auto" (move into the jaw frame) or "as-is" (keep the file's axes).
+        repair: drop degenerate faces, reverse faces wound inward and reflect a mirrored
+            quadrant layout, logging a warning that names the file and what changed; False:
+            raise on any of them.
 
     Raises:
         Teeth3DSError: missing/malformed OBJ or JSON, empty mesh, label count ≠ vertex count,
-            unknown labels.
+            unknown labels, labels that contradict the geometry (some teeth of a side on the
+            wrong side), and with ``repair=False`` any problem that repair would fix.
     """
     if frame not in ("auto", "as-is"):
         raise ValueError(f"frame must be 'auto' or 'as-is', got {frame!r}")
     obj_path = Path(obj_path)
     verts_mm, faces = _parse_obj(obj_path)
     id_patient, jaw, labels = _read_json(obj_path.with_suffix(".json"), len(verts_mm))
-    vertices = verts_mm * _MM
-    T_file_jaw = estimate_jaw_axes(vertices, labels)
+    vertices, faces, T_file_jaw, notes = _repair(obj_path, verts_mm * _MM, faces, labels, repair)
+    for note in notes:
+        _LOG.warning("%s: %s", obj_path, note)
     if frame == "auto":
         T_jaw_file = np.linalg.inv(T_file_jaw)
         vertices = vertices @ T_jaw_file[:3, :3].T + T_jaw_file[:3, 3]
@@ -201,7 +252,7 @@ def load_teeth3ds(obj_path: str | Path, frame: str = "auto") -> JawModel:
         T_out_jaw = T_file_jaw
     frames = estimate_tooth_frames(vertices, labels, T_out_jaw)
     return JawModel(id=f"{id_patient}_{jaw}", arch=jaw, vertices=vertices, faces=faces,
-                    labels=labels, tooth_frames=frames)
+                    labels=labels, tooth_frames=frames, scanned=True)
 
 
 def export_teeth3ds(jaw: JawModel, folder: str | Path) -> tuple[Path, Path]:
