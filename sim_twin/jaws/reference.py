@@ -95,7 +95,8 @@ class ReferenceSurfaces:
         tooth_ids: (K,) FDI numbers with at least one tooth sample, ascending.
         tooth_centres: (K, 3) m centroid of each tooth's samples.
         n_hidden: candidate samples (tooth surface and gum within ``gum_band`` of it) that are
-            not reference because no scanner pose sees them (0 for scanned jaws).
+            not reference because no scanner pose sees them, or (gum) every tooth sample near
+            them is hidden; 0 for scanned jaws.
     """
 
     jaw_id: str
