@@ -83,3 +83,17 @@ def test_teeth3ds_files_keep_their_whole_surface(tmp_path):
     jaw = load_teeth3ds(obj)
     assert jaw.scanned
     assert ReferenceSurfaces.from_jaw(jaw).n_hidden == 0
+
+
+def test_visibility_masks_are_cached_on_disk_when_asked(tmp_path, monkeypatch):
+    from oralscan.sim_twin.jaws import reference
+    jaw = generate_jaw(3, "lower")
+    first = ReferenceSurfaces.from_jaw(jaw)
+    monkeypatch.setenv("ORALSCAN_REFERENCE_CACHE", str(tmp_path))
+    monkeypatch.setattr(reference, "_CACHE", type(reference._CACHE)())
+    written = ReferenceSurfaces.from_jaw(jaw)
+    assert len(list(tmp_path.glob("*.npy"))) == 1
+    monkeypatch.setattr(reference, "_CACHE", type(reference._CACHE)())
+    read = ReferenceSurfaces.from_jaw(jaw)
+    for ref in (written, read):
+        assert np.array_equal(ref.points, first.points) and ref.n_hidden == first.n_hidden

@@ -7,7 +7,8 @@ could see (``visibility.visible_views``: a free line of sight at the working dis
 incidence limit and room for the wand head, whatever the arm), which drops closed interproximal
 contacts, crown surface below the gum line and gum under the crowns' bulge; a scanned jaw
 (``jaw.scanned``, a Teeth3DS file) keeps every candidate, since a scanner saw all of its surface.
-Results are cached per jaw content and arguments (``_CACHE_SIZE`` jaws per process). The
+Results are cached per jaw content and arguments (``_CACHE_SIZE`` jaws per process), and the
+visibility masks also on disk when ``$ORALSCAN_REFERENCE_CACHE`` names a folder. The
 reference then annotates each sample with:
 
 - ``tooth``: FDI of the tooth it belongs to (tooth samples) or is adjacent to (gum samples);
@@ -26,9 +27,11 @@ paper's S = S^teeth ∪ S^adj-gum.
 from __future__ import annotations
 
 import hashlib
+import os
 from collections import OrderedDict
 from dataclasses import dataclass
 from functools import cached_property
+from pathlib import Path
 
 import numpy as np
 import open3d as o3d
@@ -73,6 +76,32 @@ def _jaw_digest(jaw: JawModel) -> str:
     for k in sorted(jaw.tooth_frames):
         h.update(np.int64(k).tobytes() + jaw.tooth_frames[k].tobytes())
     return h.hexdigest()
+
+
+_DISK_CACHE_ENV = "ORALSCAN_REFERENCE_CACHE"   # folder for visibility masks across processes (opt-in)
+_VISIBILITY_VERSION = 1                       # bump when the visibility test changes
+
+
+def _cached_visibility(jaw: JawModel, pts: np.ndarray, nrm: np.ndarray, vis: VisibilityConfig,
+                       scanner: SimScannerConfig, mount: ScannerMountConfig) -> np.ndarray:
+    """(S,) bool ``visible_views(...).visible`` of the candidate samples, read from / written to
+    ``$ORALSCAN_REFERENCE_CACHE/<digest>.npy`` when that variable names a folder."""
+    folder = os.environ.get(_DISK_CACHE_ENV)
+    if not folder:
+        return visible_views(jaw.vertices, jaw.faces, pts, nrm, vis, scanner, mount).visible
+    h = hashlib.sha1(f"{_VISIBILITY_VERSION}|{_jaw_digest(jaw)}|{vis}|{scanner}|{mount}".encode())
+    h.update(np.ascontiguousarray(pts).tobytes())
+    path = Path(folder) / f"{h.hexdigest()}.npy"
+    if path.exists():
+        seen = np.load(path)
+        if seen.shape == (len(pts),) and seen.dtype == bool:
+            return seen
+    seen = visible_views(jaw.vertices, jaw.faces, pts, nrm, vis, scanner, mount).visible
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(f".{os.getpid()}.tmp.npy")
+    np.save(tmp, seen)
+    os.replace(tmp, path)                    # atomic: concurrent processes never read half a file
+    return seen
 
 
 def _nearest(base: np.ndarray, query: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -173,7 +202,7 @@ class ReferenceSurfaces:
         pts, nrm, lab = pts[keep], nrm[keep], lab[keep]
         n_candidates = len(pts)
         if not jaw.scanned:
-            seen = visible_views(v, f, pts, nrm, vis, scanner, mount).visible
+            seen = _cached_visibility(jaw, pts, nrm, vis, scanner, mount)
             pts, nrm, lab = pts[seen], nrm[seen], lab[seen]
             if not np.any(lab != 0):
                 raise ValueError(f"jaw {jaw.id}: no visible tooth surface to sample")

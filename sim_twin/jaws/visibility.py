@@ -6,10 +6,14 @@ working distance D (``ScannerMountConfig.tcp_offset``, the mid working distance,
 incidence angle acos(n·u) is within the limit (``SimScannerConfig.max_incidence_deg`` less a
 margin, see ``VisibilityConfig.cone_fraction``), and
 
-1. **line of sight**: the segment from s to c hits no triangle of the jaw mesh;
+1. **line of sight**: the segment from s to c hits no triangle of the occluder;
 2. **wand clearance**: at one of ``n_roll`` rolls about the optical axis, the wand head (the
    tip end of the wand's collision capsule, radius ``wand_radius``, the last ``head_length``
-   of its axis, from ``ScannerMountConfig``) keeps at least its radius from every triangle.
+   of its axis, from ``ScannerMountConfig``) touches no triangle of the occluder (tested with
+   rays, ``wand_head_probes``).
+
+The occluder is the jaw mesh closed into tissue (``tissue_occluder``): below the gum sheet lies
+tissue, not free space, so nothing is seen from under the gum.
 
 View directions u: the normal itself and ``n_rings`` rings of directions tilted from it
 (ring k at ``cone_fraction``·limit·k/n_rings, ``n_azimuth`` directions on the outer ring and
@@ -19,7 +23,7 @@ problem cannot shrink the reference.
 
 What this removes on a procedural jaw: closed and near-closed interproximal contacts (no line
 of sight, or the wand cannot get its window close enough), crown surface below the gum line
-(the gum sheet blocks the line of sight) and gum folded under or inside crowns.
+(the gum sheet blocks the line of sight) and gum tucked under the crowns' bulge.
 
 ``visible_views`` is the hook for reachability reports: besides the (S,) mask it returns one
 witness scanner pose per visible sample (``witness_pose``), so "visible but unreachable" can be
@@ -37,8 +41,8 @@ from oralscan.drivers.config import param
 from oralscan.drivers.fr3.description import ScannerMountConfig, T_flange_scanner
 from oralscan.sim_twin.scanner import SimScannerConfig
 
-__all__ = ["VisibilityConfig", "VisibleViews", "visible_views", "view_directions", "tissue_occluder", "witness_pose",
-           "wand_head_probes"]
+__all__ = ["VisibilityConfig", "VisibleViews", "visible_views", "view_directions", "tissue_occluder",
+           "witness_pose", "wand_head_probes"]
 
 
 @dataclass(frozen=True)
