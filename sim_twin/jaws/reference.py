@@ -89,7 +89,8 @@ def _cached_visibility(jaw: JawModel, pts: np.ndarray, nrm: np.ndarray, vis: Vis
     folder = os.environ.get(_DISK_CACHE_ENV)
     if not folder:
         return visible_views(jaw.vertices, jaw.faces, pts, nrm, vis, scanner, mount).visible
-    h = hashlib.sha1(f"{_VISIBILITY_VERSION}|{_jaw_digest(jaw)}|{vis}|{scanner}|{mount}".encode())
+    h = hashlib.sha1(f"{_VISIBILITY_VERSION}|{_jaw_digest(jaw)}|{vis}|{scanner.max_incidence_deg!r}|"
+                     f"{mount}".encode())
     h.update(np.ascontiguousarray(pts).tobytes())
     path = Path(folder) / f"{h.hexdigest()}.npy"
     if path.exists():
@@ -161,7 +162,8 @@ class ReferenceSurfaces:
         vis = visibility or VisibilityConfig()
         scn = scanner or SimScannerConfig()
         mnt = mount or ScannerMountConfig()
-        key = (_jaw_digest(jaw), float(spacing), float(gum_band), int(seed), vis, scn, mnt)
+        key = (_jaw_digest(jaw), float(spacing), float(gum_band), int(seed), vis,
+               float(scn.max_incidence_deg), mnt)          # the scanner matters by its limit only
         hit = _CACHE.get(key)
         if hit is not None:
             _CACHE.move_to_end(key)
