@@ -105,7 +105,8 @@ def view_directions(cfg: VisibilityConfig, max_incidence_deg: float) -> np.ndarr
     return np.concatenate(out)
 
 
-def wand_head_probes(cfg: VisibilityConfig, mount: ScannerMountConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def wand_head_probes(cfg: VisibilityConfig,
+                     mount: ScannerMountConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The wand-head clearance test as rays in the scanner frame: (origins (R, 3) m, unit
     directions (R, 3), lengths (R,) m). The head is clear when no ray hits the mesh within its
     length. Rays: from ``J`` points on the capsule axis (tip end back ``head_length``, every
