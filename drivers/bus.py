@@ -33,8 +33,8 @@ from . import protocol
 from .protocol import Keys, ProtocolError
 
 __all__ = [
-    "endpoint", "open_session", "wait_for_peers", "encoding_for", "Publisher", "Received",
-    "subscribe", "LatestSlot", "RingBuffer", "declare_alive", "LivelinessWatcher", "request",
+    "endpoint", "open_session", "wait_for_peers", "encoding_for", "Publisher", "LatchedPublisher", "Received",
+    "subscribe", "fetch_latched", "LatestSlot", "RingBuffer", "declare_alive", "LivelinessWatcher", "request",
     "reply", "SecuritySource", "source_text",
 ]
 
@@ -170,6 +170,52 @@ class Publisher:
         self._pub.undeclare()
 
 
+class LatchedPublisher:
+    """A typed publisher whose last message stays available to late joiners ("latched", ROS 2's
+    transient-local durability, as ``/tf_static`` wants it).
+
+    Two ways to fetch it late, so both kinds of zenoh–ROS 2 bridge and plain Zenoh clients work:
+    a Zenoh *advanced publisher* with a one-sample cache (a late advanced subscriber with history,
+    e.g. zenoh-bridge-ros2dds serving a transient-local ROS reader, gets it), and a queryable on
+    the same key that replies with the last payload (``session.get(key)``; bridges that query
+    for history). Publish rarely (on change): every put is delivered to current subscribers too.
+    """
+
+    def __init__(self, session: zenoh.Session, key: str, typename: str) -> None:
+        import zenoh.ext
+        protocol.msg_class(typename)
+        self.key = key
+        self.typename = typename
+        self.sent = 0
+        self._last: bytes | None = None
+        self._lock = threading.Lock()
+        # sample-miss detection sequences by number: no session timestamping needed for the cache
+        self._pub = zenoh.ext.declare_advanced_publisher(
+            session, key, encoding=encoding_for(typename), cache=zenoh.ext.CacheConfig(max_samples=1),
+            sample_miss_detection=zenoh.ext.MissDetectionConfig(), publisher_detection=True)
+        self._queryable = session.declare_queryable(key, self._on_query)
+
+    def _on_query(self, query: zenoh.Query) -> None:
+        with self._lock:
+            last = self._last
+        if last is not None:
+            query.reply(self.key, last, encoding=encoding_for(self.typename))
+
+    def put(self, msg: Any) -> bytes:
+        """Encode (validating), publish and latch ``msg``; returns the payload bytes sent."""
+        payload = protocol.encode(self.typename, msg)
+        with self._lock:
+            self._last = payload
+        self._pub.put(payload)
+        self.sent += 1
+        return payload
+
+    def close(self) -> None:
+        """Undeclare the queryable and the publisher."""
+        self._queryable.undeclare()
+        self._pub.undeclare()
+
+
 @dataclass(frozen=True)
 class Received:
     """One sample as it arrived: raw payload bytes plus what is needed to decode them.
@@ -228,6 +274,22 @@ def subscribe(session: zenoh.Session, key: str, typename: str,
 
     return session.declare_subscriber(key, on_sample)
 
+
+def fetch_latched(session: zenoh.Session, key: str, typename: str, sink: Callable[[Received], None],
+                  timeout_s: float = 1.0) -> int:
+    """Ask for the latched value of ``key`` (a :class:`LatchedPublisher`'s queryable) and hand each
+    reply to ``sink`` as a :class:`Received`, as if it had just been published; returns how many
+    arrived (0 when nobody latches it). Blocking (at most ``timeout_s``); not from a callback."""
+    protocol.msg_class(typename)
+    n = 0
+    for rep in session.get(key, timeout=timeout_s):
+        if rep.ok is None:
+            continue
+        sample = rep.ok
+        sink(Received(str(sample.key_expr), typename, sample.payload.to_bytes(), _schema_text(sample.encoding),
+                      time.time_ns()))
+        n += 1
+    return n
 
 class LatestSlot(Generic[T]):
     """Thread-safe holder of the newest value (e.g. the latest joint state).

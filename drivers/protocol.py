@@ -134,6 +134,10 @@ class Keys:
 
     Topics (pub/sub) and their types are listed in :data:`TOPIC_TYPES`; queries in
     :data:`QUERY_TYPES`. MCAP topic names are the keys with a leading ``/`` (:meth:`topic`).
+    TF is the exception to the namespace: ``tf`` and ``tf_static`` are the keys that
+    zenoh-bridge-ros2dds maps to the ROS 2 topics ``/tf`` and ``/tf_static`` (a ROS topic's
+    key is its name without the leading ``/``), so rviz2 and tf2 see the tree without remapping
+    (docs/ros2_bridge.md). ``tf_static`` is latched (:class:`~oralscan.drivers.bus.LatchedPublisher`).
     """
 
     namespace: str = "oralscan"
@@ -150,6 +154,7 @@ class Keys:
     safety_event: str = field(init=False)
     cloud: str = field(init=False)
     tf: str = field(init=False)
+    tf_static: str = field(init=False)
     contact: str = field(init=False)
     tooth_coverage: str = field(init=False)
     memory_voxels: str = field(init=False)
@@ -176,7 +181,7 @@ class Keys:
             camera_info=f"{ns}/scanner/camera_info", status=f"{ns}/runtime/status",
             estop=f"{ns}/runtime/estop", tcp_target=f"{ns}/runtime/tcp_target",
             policy_step=f"{ns}/runtime/policy_step", safety_event=f"{ns}/runtime/safety_event",
-            cloud=f"{ns}/runtime/cloud", tf=f"{ns}/tf", contact=f"{ns}/twin/contact",
+            cloud=f"{ns}/runtime/cloud", tf="tf", tf_static="tf_static", contact=f"{ns}/twin/contact",
             tooth_coverage=f"{ns}/twin/coverage", memory_voxels=f"{ns}/runtime/memory_voxels",
             rejected_input=f"{ns}/runtime/rejected_input",
             scan_start=f"{ns}/runtime/scan/start", scan_stop=f"{ns}/runtime/scan/stop",
@@ -233,7 +238,8 @@ TOPIC_TYPES: Mapping[str, str] = {
     "policy_step": POLICY_STEP,
     "safety_event": SAFETY_EVENT,
     "cloud": POINT_CLOUD2,            # accumulated reconstruction, every N steps
-    "tf": TF_MESSAGE,
+    "tf": TF_MESSAGE,                 # ROS /tf (not namespaced): base → flange, base → tcp_target
+    "tf_static": TF_MESSAGE,          # ROS /tf_static, latched: world → base, flange → scanner → tcp
     "contact": CONTACT_EVENT,         # twin only
     "tooth_coverage": TOOTH_COVERAGE, # twin only: the evaluator's per-tooth coverage, each scored step
     "memory_voxels": MEMORY_VOXELS,   # occupied + frontier voxels of the memory, <= 1 Hz by default

@@ -81,11 +81,11 @@ ROLE_GRANTS: Mapping[str, Grant] = {
     # The only node that commands the arm; it serves the scan / status / reset queries.
     "runtime": Grant(
         publish=("joint_command", "status", "tcp_target", "policy_step", "safety_event", "cloud",
-                 "tf", "memory_voxels"),
+                 "tf", "tf_static", "memory_voxels"),
         # joint_command: it watches its own key for samples it did not send (foreign_command)
         subscribe=("joint_states", "arm_status", "depth", "camera_info", "estop", "contact",
                    "tooth_coverage", "joint_command"),
-        serve=("scan_start", "scan_stop", "status_query", "reset"),
+        serve=("scan_start", "scan_stop", "status_query", "reset", "tf_static"),   # tf_static: latched
         call=("arm_recover",), alive=("runtime",), watch=True),
     # FR3 driver: publishes the arm state, follows joint_command, brakes on estop.
     "arm_driver": Grant(
@@ -101,9 +101,9 @@ ROLE_GRANTS: Mapping[str, Grant] = {
     # An authorised operator console (oralscan-ctl): scan control, reset, recover and e-stop.
     "operator": Grant(
         publish=("estop",), subscribe=ALL_TOPICS,
-        call=("scan_start", "scan_stop", "status_query", "reset", "arm_recover"), watch=True),
+        call=("scan_start", "scan_stop", "status_query", "reset", "arm_recover", "tf_static"), watch=True),
     # Read-only viewers (dashboards, a Foxglove bridge): every topic and the status query.
-    "monitor": Grant(subscribe=ALL_TOPICS, call=("status_query",), watch=True),
+    "monitor": Grant(subscribe=ALL_TOPICS, call=("status_query", "tf_static"), watch=True),
 }
 """Role → what it may do. Anything not granted is denied (``default_permission: "deny"``)."""
 

@@ -19,8 +19,8 @@ Channels (the bus topics keep their recording names, so ``docs/foxglove_layout.j
 session and a recording alike):
 
 - the bus topics as they are (:data:`RAW_TOPICS`), ros2msg schema + CDR, topic = key with a
-  leading ``/``: the TF tree ``/<ns>/tf`` (world → base → flange → scanner → tcp, base →
-  tcp_target), the depth image ``/<ns>/scanner/depth`` (sensor_msgs/Image 32FC1),
+  leading ``/``: the TF tree on ``/tf`` (base → flange, base → tcp_target) and ``/tf_static``
+  (world → base, flange → scanner → tcp; latched: fetched at start), the depth image ``/<ns>/scanner/depth`` (sensor_msgs/Image 32FC1),
   ``camera_info``, ``runtime/status``, ``runtime/tcp_target``, ``runtime/policy_step``,
   ``runtime/safety_event``, ``runtime/cloud``, ``runtime/memory_voxels`` (the memory's occupied
   and frontier voxels, ``oralscan_msgs/msg/MemoryVoxels``), ``arm/joint_states``,
@@ -73,7 +73,7 @@ from oralscan.runtime.workspace import WorkspaceConfig
 __all__ = ["LiveViewConfig", "LiveView", "RAW_TOPICS", "view_topics", "enum_names", "frustum_update",
            "cloud_message", "voxel_update", "open_bus", "main"]
 
-RAW_TOPICS: tuple[str, ...] = ("tf", "depth", "camera_info", "status", "tcp_target", "policy_step",
+RAW_TOPICS: tuple[str, ...] = ("tf", "tf_static", "depth", "camera_info", "status", "tcp_target", "policy_step",
                                "safety_event", "cloud", "memory_voxels", "joint_states", "arm_status",
                                "contact", "tooth_coverage")
 """``Keys`` attributes of the bus topics the view republishes unchanged."""
@@ -281,6 +281,8 @@ class LiveView:
             key = getattr(k, name)
             sink = self._events.put if name == "safety_event" else self._slots[name].put
             self._subs.append(bus.subscribe(self._session, key, k.typename(key), sink))
+        # /tf_static is published once: a view started after the runtime asks for the latched value
+        bus.fetch_latched(self._session, k.tf_static, protocol.TF_MESSAGE, self._slots["tf_static"].put)
         self._thread.start()
         return self.port
 

@@ -10,13 +10,19 @@ style is inline CSS, and there is no script. It is built from what a run folder 
   frame-to-command latency) and counters;
 - ``metrics.json`` (twin runs): the paper's metrics, per-tooth coverage and the coverage over steps;
   a hardware run has no ground truth, and the page says so in those sections;
+- ``coverage_map.npz`` (twin runs, :func:`load_coverage_map`): every reference sample of the jaw
+  with its tooth, side (occlusal / buccal / lingual / proximal, −1 gum) and whether the
+  reconstruction covers it — drawn as the per-tooth map (each tooth side covered / thin / missed,
+  seen from occlusal, buccal and lingual) and the region-coverage table;
+- ``reconstruction.png`` and ``coverage.png`` (twin runs): the twin's own pictures, embedded;
 - ``scan.mcap``: the final accumulated cloud (the last ``/<ns>/runtime/cloud``), drawn from three
   sides (occlusal, front, side; orthographic, coloured by the distance toward the viewer), and the
   safety supervisor's events (``/<ns>/runtime/safety_event``), read with
   :func:`oralscan.runtime.recorder.read_messages`.
 
-Sections (each an ``<section id=…>``, :data:`SECTIONS`): summary, coverage-over-steps,
-per-tooth-coverage, reconstruction, termination, faults, timing.
+Times are seconds from the recording's start (its first message on any topic). Sections (each an
+``<section id=…>``, :data:`SECTIONS`): summary, tooth-map, coverage-over-steps,
+per-tooth-coverage, region-coverage, reconstruction, twin-images, termination, faults, timing.
 """
 
 from __future__ import annotations
@@ -35,17 +41,32 @@ import numpy as np
 
 from oralscan.drivers import protocol
 from oralscan.drivers.protocol import Keys
-from oralscan.runtime.recorder import RecordingError, read_messages
+from oralscan.drivers.protocol import ProtocolError
+from oralscan.runtime.recorder import RecordingError, read_raw
 
-__all__ = ["SECTIONS", "SUCCESS_Q10", "SafetyRow", "RunData", "load_run", "render_report",
-           "write_report", "main"]
+__all__ = ["SECTIONS", "SUCCESS_Q10", "THIN", "STATES", "SIDES", "SafetyRow", "FaultRow", "CoverageMap",
+           "RunData", "load_coverage_map", "state_of", "load_run", "render_report", "write_report", "main"]
 
-SECTIONS: tuple[str, ...] = ("summary", "coverage-over-steps", "per-tooth-coverage", "reconstruction",
-                             "termination", "faults", "timing")
+SECTIONS: tuple[str, ...] = ("summary", "tooth-map", "coverage-over-steps", "per-tooth-coverage",
+                             "region-coverage", "reconstruction", "twin-images", "termination", "faults",
+                             "timing")
 """The ``id`` of every section of the page, in order."""
 
 SUCCESS_Q10 = 0.85
 """Success: the 10th percentile of per-tooth coverage reaches this (the paper's criterion)."""
+
+THIN = 0.5
+"""A tooth (or one side of it) is *covered* at ≥ :data:`SUCCESS_Q10`, *thin* at ≥ this, else *missed*."""
+
+STATES = ("covered", "thin", "missed")
+"""Coverage states of the per-tooth map, best first."""
+
+SIDES = ("occlusal", "buccal", "lingual")
+"""Tooth sides of the map and the region table; ``coverage_map.npz``'s ``group`` indexes
+``SIDES + ("proximal",)`` (−1 gum)."""
+
+_STATE_RGB = {"covered": "#2e9e4f", "thin": "#f0a500", "missed": "#d62828"}
+_GUM_RGB = "#d9d4cf"
 
 _TERMINATION_TEXT = {
     "success": f"every tooth covered: the 10th percentile of per-tooth coverage reached {SUCCESS_Q10:.2f}",
@@ -71,18 +92,95 @@ class SafetyRow:
     detail: str
 
 
+@dataclass(frozen=True)
+class FaultRow:
+    """One distinct fault (by rule): when it first fired (s from the recording's start, None when
+    only the summary names it), how often the recording holds it, and its text."""
+
+    rule: str
+    first_s: float | None
+    occurrences: int
+    detail: str
+
+
+@dataclass(frozen=True)
+class CoverageMap:
+    """``coverage_map.npz`` of a twin run (written by the twin's evaluator).
+
+    Attributes:
+        points: (S, 3) m reference samples in the jaw frame (+z occlusal).
+        arch: (S, 2) m the samples unrolled along the arch (u along the arch, v = jaw z).
+        tooth: (S,) FDI of the owner (tooth samples) or adjacent tooth (gum samples).
+        group: (S,) index into ``SIDES + ("proximal",)``, −1 gum.
+        covered: (S,) bool: a reconstructed point within tau_cov.
+        tau_cov: coverage threshold (m).
+    """
+
+    points: np.ndarray
+    arch: np.ndarray
+    tooth: np.ndarray
+    group: np.ndarray
+    covered: np.ndarray
+    tau_cov: float
+
+    @property
+    def teeth(self) -> list[int]:
+        """FDI numbers with tooth samples, in the arch's order (the map's left to right)."""
+        teeth = sorted(set(int(t) for t in self.tooth[self.group >= 0]))
+        u = {t: float(np.median(self.arch[(self.tooth == t) & (self.group >= 0), 0])) for t in teeth}
+        return sorted(teeth, key=u.__getitem__)
+
+    def coverage(self, tooth: int, side: str | None = None) -> float:
+        """Covered fraction of ``tooth``'s samples (one side of it, or all); NaN with no sample."""
+        sel = (self.tooth == tooth) & (self.group >= 0)
+        if side is not None:
+            sel &= self.group == SIDES.index(side)
+        return float(self.covered[sel].mean()) if np.any(sel) else float("nan")
+
+
+def load_coverage_map(path: str | Path) -> CoverageMap:
+    """Read ``coverage_map.npz``.
+
+    Raises:
+        ValueError: not an npz with the arrays above, or their lengths disagree.
+    """
+    try:
+        with np.load(path) as z:
+            arrays = {k: z[k] for k in ("points", "arch", "tooth", "group", "covered", "tau_cov")}
+    except (OSError, KeyError, ValueError) as exc:
+        raise ValueError(f"{path}: not a coverage map: {exc}") from exc
+    n = len(arrays["points"])
+    if arrays["points"].shape != (n, 3) or arrays["arch"].shape != (n, 2) or any(
+            arrays[k].shape != (n,) for k in ("tooth", "group", "covered")):
+        raise ValueError(f"{path}: coverage map arrays disagree in shape: "
+                         + ", ".join(f"{k} {a.shape}" for k, a in arrays.items()))
+    return CoverageMap(arrays["points"].astype(np.float64), arrays["arch"].astype(np.float64),
+                       arrays["tooth"].astype(np.int64), arrays["group"].astype(np.int64),
+                       arrays["covered"].astype(bool), float(arrays["tau_cov"]))
+
+
+def state_of(coverage: float) -> str:
+    """``covered`` / ``thin`` / ``missed`` for a coverage in 0..1 (NaN: missed)."""
+    if coverage >= SUCCESS_Q10:
+        return "covered"
+    return "thin" if coverage >= THIN else "missed"
+
+
 @dataclass
 class RunData:
     """What :func:`render_report` draws; ``cloud`` (N, 3) m world or None; times in s from the
-    recording's first message."""
+    recording's start (its first message on any topic)."""
 
     run_dir: Path
     summary: dict[str, Any]
     metrics: dict[str, Any] | None
     cloud: np.ndarray | None
     safety: list[SafetyRow] = field(default_factory=list)
-    fault_events: list[tuple[float, str]] = field(default_factory=list)
+    faults: list[FaultRow] = field(default_factory=list)
+    coverage_map: CoverageMap | None = None
+    twin_images: dict[str, bytes] = field(default_factory=dict)
     recording_error: str | None = None
+    map_error: str | None = None
 
 
 def _read_json(path: Path) -> dict[str, Any] | None:
@@ -111,36 +209,77 @@ def load_run(run_dir: str | Path, namespace: str = "oralscan") -> RunData:
     if summary is None:
         raise FileNotFoundError(f"{run_dir}: no runtime_summary.json (not a run folder of oralscan-runtime)")
     run = RunData(run_dir, summary, _read_json(run_dir / "metrics.json"), None)
+    if (run_dir / "coverage_map.npz").exists():
+        try:
+            run.coverage_map = load_coverage_map(run_dir / "coverage_map.npz")
+        except ValueError as exc:
+            run.map_error = str(exc)
+    for name in TWIN_IMAGES:
+        if (run_dir / name).is_file():
+            run.twin_images[name] = (run_dir / name).read_bytes()
+    events: list[tuple[float, str, str]] = []
     mcap = run_dir / "scan.mcap"
     if not mcap.exists():
         run.recording_error = "no scan.mcap in the run folder"
-        return run
-    keys = Keys(namespace)
+    else:
+        events = _read_recording(run, mcap, Keys(namespace))
+    run.faults = _distinct_faults(list(summary.get("faults") or []), events)
+    return run
+
+
+TWIN_IMAGES = ("reconstruction.png", "coverage.png")
+"""The twin's own pictures in a run folder, embedded as they are."""
+
+
+def _read_recording(run: RunData, mcap: Path, keys: Keys) -> list[tuple[float, str, str]]:
+    """Fill ``run.cloud`` and ``run.safety`` from the recording; return its fault events
+    ``(t s from the recording's start, rule, detail)``."""
     cloud_topic, safety_topic = Keys.topic(keys.cloud), Keys.topic(keys.safety_event)
     reactions = {v: n[len("REACTION_"):].lower() for n, _, v in protocol.typestore().fielddefs[protocol.SAFETY_EVENT][0]
                  if n.startswith("REACTION_")}
     rows: dict[str, dict[str, Any]] = {}
+    faults: list[tuple[float, str, str]] = []
     t0: int | None = None
     try:
-        for rec in read_messages(mcap, [cloud_topic, safety_topic]):
-            t0 = rec.log_time_ns if t0 is None else t0
-            t = (rec.log_time_ns - t0) / 1e9
-            if rec.topic == cloud_topic:
-                run.cloud = protocol.pointcloud2_arrays(rec.msg)[1]
-            elif rec.msg.reaction:
-                ev = rec.msg
-                row = rows.setdefault(ev.rule_name, dict(n=0, reaction=0, first=t, last=t, detail=ev.detail))
+        for raw in read_raw(mcap):                      # every topic: the start is the first message
+            t0 = raw.log_time_ns if t0 is None else t0
+            if raw.topic not in (cloud_topic, safety_topic):
+                continue
+            try:
+                msg = protocol.decode(raw.typename, raw.payload, raw.typename)
+            except ProtocolError as exc:
+                raise RecordingError(f"{mcap}: {raw.topic} at log time {raw.log_time_ns} ns does not "
+                                     f"decode: {exc}") from exc
+            t = (raw.log_time_ns - t0) / 1e9
+            if raw.topic == cloud_topic:
+                run.cloud = protocol.pointcloud2_arrays(msg)[1]
+            elif msg.reaction:
+                row = rows.setdefault(msg.rule_name, dict(n=0, reaction=0, first=t, last=t, detail=msg.detail))
                 row["n"] += 1
                 row["last"] = t
-                if ev.reaction >= row["reaction"]:
-                    row["reaction"], row["detail"] = int(ev.reaction), ev.detail
-                if reactions.get(int(ev.reaction)) == "fault":
-                    run.fault_events.append((t, f"{ev.rule_name}: {ev.detail}"))
+                if msg.reaction >= row["reaction"]:
+                    row["reaction"], row["detail"] = int(msg.reaction), msg.detail
+                if reactions.get(int(msg.reaction)) == "fault":
+                    faults.append((t, msg.rule_name, msg.detail))
     except RecordingError as exc:
         run.recording_error = str(exc)
     run.safety = [SafetyRow(rule, r["n"], reactions.get(r["reaction"], str(r["reaction"])), r["first"],
                             r["last"], r["detail"]) for rule, r in sorted(rows.items(), key=lambda kv: -kv[1]["n"])]
-    return run
+    return faults
+
+
+def _distinct_faults(summary_faults: list[str], events: list[tuple[float, str, str]]) -> list[FaultRow]:
+    """One row per fault rule: the summary's ``"rule: detail"`` strings and the recording's fault
+    events of the same rule are the same fault, listed once (first time, number of events)."""
+    by_rule: dict[str, dict[str, Any]] = {}
+    for t, rule, detail in events:
+        row = by_rule.setdefault(rule, dict(first=t, n=0, detail=f"{rule}: {detail}"))
+        row["n"] += 1
+    for text in summary_faults:
+        rule = str(text).split(":", 1)[0].strip()
+        row = by_rule.setdefault(rule, dict(first=None, n=0, detail=str(text)))
+        row["detail"] = str(text)          # the supervisor's latched text wins over an event's
+    return [FaultRow(rule, r["first"], r["n"], r["detail"]) for rule, r in by_rule.items()]
 
 
 # --------------------------------------------------------------------------------------------
@@ -218,6 +357,54 @@ def reconstruction_png(cloud: np.ndarray) -> str:
     return _png(fig)
 
 
+def tooth_map_png(cmap: CoverageMap) -> str:
+    """Inline PNG of the per-tooth map: every reference sample coloured by the state (covered /
+    thin / missed, :func:`state_of`) of its tooth's side, gum grey; the occlusal view (jaw x–y,
+    mm) above the buccal and lingual views (the arch unrolled: along-arch u × height z, mm, same
+    left-to-right order as the occlusal view), FDI numbers at the teeth."""
+    plt = _pyplot()
+    teeth = cmap.teeth
+    colour = np.full(len(cmap.points), _GUM_RGB, dtype=object)
+    for t in teeth:
+        whole = state_of(cmap.coverage(t))
+        for g in range(len(SIDES) + 1):
+            sel = (cmap.tooth == t) & (cmap.group == g)
+            side_cov = cmap.coverage(t, SIDES[g]) if g < len(SIDES) else float("nan")
+            colour[sel] = _STATE_RGB[state_of(side_cov) if g < len(SIDES) else whole]
+    fig = plt.figure(figsize=(11, 8.2))
+    grid = fig.add_gridspec(3, 1, height_ratios=[3.2, 1, 1])
+    ax = fig.add_subplot(grid[0])
+    P = cmap.points * 1e3
+    order = np.argsort(P[:, 2])                      # occlusal surfaces drawn last (on top)
+    ax.scatter(P[order, 0], P[order, 1], c=list(colour[order]), s=2.0, linewidths=0)
+    for t in teeth:
+        c = P[(cmap.tooth == t) & (cmap.group >= 0)].mean(axis=0)
+        ax.text(c[0], c[1], str(t), ha="center", va="center", fontsize=8, weight="bold",
+                bbox=dict(boxstyle="round,pad=0.15", fc="white", ec="none", alpha=0.75))
+    ax.set_aspect("equal")
+    ax.set_title("occlusal view (from +z)", fontsize=10)
+    ax.set_xlabel("x (mm)")
+    ax.set_ylabel("y (mm)")
+    A = cmap.arch * 1e3
+    for row, side in ((1, "buccal"), (2, "lingual")):
+        ax = fig.add_subplot(grid[row])
+        sel = cmap.group == SIDES.index(side)
+        ax.scatter(A[sel, 0], A[sel, 1], c=list(colour[sel]), s=2.0, linewidths=0)
+        for t in teeth:
+            at = sel & (cmap.tooth == t)
+            if np.any(at):
+                ax.text(np.median(A[at, 0]), A[at, 1].max() + 1.0, str(t), ha="center", va="bottom", fontsize=7)
+        ax.set_title(f"{side} view (arch unrolled)", fontsize=10)
+        ax.set_xlabel("along the arch (mm)")
+        ax.set_ylabel("z (mm)")
+        ax.margins(y=0.35)
+    handles = [plt.Line2D([], [], ls="", marker="o", color=_STATE_RGB[k], label=k) for k in STATES]
+    handles.append(plt.Line2D([], [], ls="", marker="o", color=_GUM_RGB, label="gum"))
+    fig.legend(handles=handles, loc="upper right", ncol=4, fontsize=9, frameon=False)
+    fig.tight_layout(rect=(0, 0, 1, 0.97))
+    return _png(fig)
+
+
 # --------------------------------------------------------------------------------------------
 # HTML
 # --------------------------------------------------------------------------------------------
@@ -236,6 +423,11 @@ img{max-width:100%} .note{color:#5c6b7a;font-size:13px}
 .ok{background:#d8f3dc;color:#1b5e20} .warn{background:#fff3cd;color:#7a5b00} .bad{background:#fde2e1;color:#9b1c1c}
 .cards{display:flex;flex-wrap:wrap;gap:12px} .card{background:#eef2f5;border-radius:6px;padding:8px 14px;min-width:120px}
 .card b{display:block;font-size:20px} .card span{font-size:12px;color:#5c6b7a}
+.teeth{display:flex;flex-wrap:wrap;gap:4px;margin:8px 0}
+.tooth{display:inline-flex;flex-direction:column;align-items:center;min-width:44px;padding:3px 4px;border-radius:5px;
+color:#fff;font-size:12px;font-weight:600} .tooth small{font-weight:400;font-size:10px}
+.covered{background:#2e9e4f} .thin{background:#f0a500} .missed{background:#d62828}
+td.covered,td.thin,td.missed{color:#fff}
 """
 
 
@@ -318,6 +510,63 @@ def _reconstruction(run: RunData) -> str:
     return _section("reconstruction", "Reconstruction from three sides", body)
 
 
+def _no_map(run: RunData) -> str:
+    why = run.map_error or ("no coverage_map.npz in the run folder (hardware run: no reference to score against)"
+                            if not run.metrics else "no coverage_map.npz in the run folder (empty reconstruction)")
+    return f'<p class="note">No per-tooth map: {_esc(why)}.</p>'
+
+
+def _tooth_map(run: RunData) -> str:
+    cmap = run.coverage_map
+    if cmap is None:
+        return _section("tooth-map", "What was missed", _no_map(run))
+    chips = []
+    for t in cmap.teeth:
+        whole = state_of(cmap.coverage(t))
+        sides = {side: state_of(cmap.coverage(t, side)) for side in SIDES}
+        weak = [side for side, st in sides.items() if st != "covered"]
+        attrs = " ".join(f'data-{side}="{st}"' for side, st in sides.items())
+        chips.append(f'<span class="tooth {whole}" data-tooth="{t}" data-state="{whole}" {attrs} '
+                     f'title="{_esc(", ".join(f"{k} {v}" for k, v in sides.items()))}">{t}'
+                     f'<small>{_esc("/".join(side[0].upper() for side in weak) or "ok")}</small></span>')
+    missed = [t for t in cmap.teeth if state_of(cmap.coverage(t)) == "missed"]
+    thin = [t for t in cmap.teeth if state_of(cmap.coverage(t)) == "thin"]
+    body = (f'<div class="teeth" id="tooth-states">{"".join(chips)}</div>'
+            f'<p class="note">Each tooth: <span class="badge ok">covered</span> ≥ {SUCCESS_Q10:.2f} of its '
+            f'reference surface within τ_cov = {cmap.tau_cov * 1e3:.2f} mm, thin ≥ {THIN:.2f}, missed below; '
+            'the letters name its sides that are not covered (O occlusal, B buccal, L lingual).</p>'
+            + _img(tooth_map_png(cmap), "per-tooth map: occlusal, buccal and lingual views coloured by coverage state")
+            + f'<p class="note">Missed teeth: {_esc(", ".join(map(str, missed)) or "none")}; thin: '
+            f'{_esc(", ".join(map(str, thin)) or "none")}.</p>')
+    return _section("tooth-map", "What was missed", body)
+
+
+def _region_coverage(run: RunData) -> str:
+    cmap = run.coverage_map
+    if cmap is None:
+        return _section("region-coverage", "Region coverage per tooth", _no_map(run))
+    head = "<tr><th>tooth</th><th>whole tooth</th>" + "".join(f"<th>{side}</th>" for side in SIDES) + "</tr>"
+    rows = []
+    for t in cmap.teeth:
+        cells = [cmap.coverage(t)] + [cmap.coverage(t, side) for side in SIDES]
+        rows.append(f'<tr data-tooth="{t}"><td>{t}</td>' + "".join(
+            f'<td class="num {state_of(c)}">{_num(c, 2)}</td>' if np.isfinite(c) else '<td class="num">—</td>'
+            for c in cells) + "</tr>")
+    body = (f'<table id="region-table">{head}{"".join(rows)}</table><p class="note">Covered fraction of each '
+            'side of each tooth (from coverage_map.npz); — : the side has no reference sample.</p>')
+    return _section("region-coverage", "Region coverage per tooth", body)
+
+
+def _twin_images(run: RunData) -> str:
+    if not run.twin_images:
+        return _section("twin-images", "The twin's pictures",
+                        '<p class="note">No twin pictures in the run folder (hardware run).</p>')
+    body = "".join(f'<figure>{_img("data:image/png;base64," + base64.b64encode(data).decode("ascii"), name)}'
+                   f"<figcaption class=note>{_esc(name)}</figcaption></figure>"
+                   for name, data in run.twin_images.items())
+    return _section("twin-images", "The twin's pictures", body)
+
+
 def _termination(run: RunData) -> str:
     t = run.summary.get("termination")
     text = _TERMINATION_TEXT.get(t or "", "the scan did not end normally")
@@ -328,12 +577,14 @@ def _termination(run: RunData) -> str:
 
 
 def _faults(run: RunData) -> str:
-    faults = list(run.summary.get("faults") or [])
-    body = ("<p><b>Faults:</b></p><ul>" + "".join(f"<li>{_esc(f)}</li>" for f in faults) + "</ul>"
-            if faults else '<p><span class="badge ok">no fault</span> the supervisor latched no fault.</p>')
-    if run.fault_events:
-        body += "<table><tr><th>t (s)</th><th>fault event</th></tr>" + "".join(
-            f'<tr><td class="num">{t:.2f}</td><td>{_esc(d)}</td></tr>' for t, d in run.fault_events[:50]) + "</table>"
+    if run.faults:
+        body = ("<p><b>Faults</b> (each once; t from the start of the recording):</p><table id=\"fault-table\">"
+                "<tr><th>first (s)</th><th>rule</th><th>events</th><th>fault</th></tr>" + "".join(
+                    f'<tr><td class="num">{"—" if f.first_s is None else f"{f.first_s:.2f}"}</td><td>{_esc(f.rule)}</td>'
+                    f'<td class="num">{f.occurrences}</td><td>{_esc(f.detail)}</td></tr>' for f in run.faults)
+                + "</table>")
+    else:
+        body = '<p><span class="badge ok">no fault</span> the supervisor latched no fault.</p>'
     if run.safety:
         body += ("<p><b>Safety supervisor events</b> (activations per rule; t from the start of the recording):</p>"
                  "<table><tr><th>rule</th><th>activations</th><th>strongest reaction</th><th>first (s)</th>"
@@ -379,8 +630,8 @@ def render_report(run: RunData) -> str:
     m = run.metrics or {}
     subtitle = " · ".join(x for x in (f"run {run.run_dir.name}", f"jaw {m['jaw']}" if "jaw" in m else "",
                                       f"recording {Path(run.summary.get('recording') or 'scan.mcap').name}") if x)
-    sections = [_summary(run), _coverage_curve(run), _per_tooth(run), _reconstruction(run), _termination(run),
-                _faults(run), _timing(run)]
+    sections = [_summary(run), _tooth_map(run), _coverage_curve(run), _per_tooth(run), _region_coverage(run),
+                _reconstruction(run), _twin_images(run), _termination(run), _faults(run), _timing(run)]
     return ("<!DOCTYPE html>\n<html lang=\"en\"><head><meta charset=\"utf-8\">"
             f"<title>OralScan report {_esc(run.run_dir.name)}</title><style>{_CSS}</style></head><body>\n"
             f"<header><h1>OralScan scan report</h1><p>{_esc(subtitle)}</p></header>\n<main>\n"

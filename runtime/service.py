@@ -326,6 +326,8 @@ class RuntimeService:
 
         self._final_cloud: threading.Thread | None = None  # publishes the last scan's reconstruction
         self._recorder: Recorder | None = None
+        self._tf_static_pub: bus.LatchedPublisher | None = None
+        self._tf_static_payload: bytes | None = None  # the latched /tf_static, again at each new file
         self._scans_started = 0                       # scan/start accepted in this service run
         self._rotations: deque[tuple[int, Path]] = deque()  # (stamp ns, next file): recorder thread
         self._late_records = 0
@@ -369,6 +371,8 @@ class RuntimeService:
                 ("tf", k.tf, protocol.TF_MESSAGE), ("voxels", k.memory_voxels, protocol.MEMORY_VOXELS)):
             self._pubs[name] = bus.Publisher(z, key, typename, priority=zenoh.Priority.REAL_TIME
                                              if name == "command" else zenoh.Priority.DATA)
+        self._tf_static_pub = bus.LatchedPublisher(z, k.tf_static, protocol.TF_MESSAGE)
+        self._publish_tf_static(time.time_ns())
         own = self._pubs["command"].source_id
 
         def on_command(r: bus.Received) -> None:  # every sample on our own output key
@@ -388,6 +392,9 @@ class RuntimeService:
             s.undeclare()
         for p in self._pubs.values():
             p.close()
+        if self._tf_static_pub is not None:
+            self._tf_static_pub.close()
+            self._tf_static_pub = None
         if self._watcher is not None:
             self._watcher.close()
         if self._alive_token is not None:
@@ -782,15 +789,21 @@ class RuntimeService:
                             detail=ev.detail[:1000])
         self._publish("safety", msg, ev.stamp_ns)
 
+    def _publish_tf_static(self, now: int) -> None:
+        """The fixed transforms once, latched on ``/tf_static``: world → base (mount), flange →
+        scanner (hand-eye) and scanner → tcp (they do not depend on the joint angles)."""
+        q = np.zeros(7)
+        T_bf, T_bs, T_bt = self.kin.fk(q, "flange"), self.kin.fk(q, "scanner"), self.kin.fk(q, "tcp")
+        msg = protocol.tf_message([(now, "world", "base", self.T_world_base),
+                                   (now, "flange", "scanner", np.linalg.inv(T_bf) @ T_bs),
+                                   (now, "scanner", "tcp", np.linalg.inv(T_bs) @ T_bt)])
+        self._tf_static_payload = self._tf_static_pub.put(msg)
+        self._record_ring.put(("raw", self.keys.tf_static, protocol.TF_MESSAGE, self._tf_static_payload, now))
+
     def _record_tf(self, now: int) -> None:
+        """The moving transforms on ``/tf``: base → flange (joint angles), base → tcp_target."""
         q = self._q_meas
-        T_wb = self.T_world_base
-        T_bf = self.kin.fk(q, "flange")
-        T_bs = self.kin.fk(q, "scanner")
-        T_bt = self.kin.fk(q, "tcp")
-        items = [(now, "world", "base", T_wb), (now, "base", "flange", T_bf),
-                 (now, "flange", "scanner", np.linalg.inv(T_bf) @ T_bs),
-                 (now, "scanner", "tcp", np.linalg.inv(T_bs) @ T_bt)]
+        items = [(now, "base", "flange", self.kin.fk(q, "flange"))]
         if self._T_goal is not None:
             items.append((now, "base", "tcp_target", self._T_goal))
         self._publish("tf", protocol.tf_message(items), now)
@@ -986,7 +999,7 @@ class RuntimeService:
             while heap and (stop or heap[0][0] <= horizon):
                 t, _, (kind, key, typename, payload, _) = heapq.heappop(heap)
                 if kind == "rotate":
-                    self._rotate_recording(payload)
+                    self._rotate_recording(payload, t)
                     continue
                 if t < last_written:
                     self._late_records += 1
@@ -1016,14 +1029,17 @@ class RuntimeService:
                     protocol.encode(protocol.STRING, protocol.make(protocol.STRING, data=note)))
         return key, typename, payload
 
-    def _rotate_recording(self, path: Path) -> None:
-        """Recorder thread: finalize the current MCAP and open ``path`` for the next scan."""
+    def _rotate_recording(self, path: Path, t: int) -> None:
+        """Recorder thread: finalize the current MCAP and open ``path`` for the next scan (at
+        log time ``t`` ns), which starts with the latched ``/tf_static``."""
         if self._recorder is None:  # recording already failed: the fault said so
             return
         try:
             self._recorder.close()
             self._recorder = Recorder(path, self.cfg.recording.mcap,
                                       metadata={"namespace": self.cfg.bus.namespace})
+            if self._tf_static_payload is not None:
+                self._recorder.record(self.keys.tf_static, protocol.TF_MESSAGE, self._tf_static_payload, t)
         except (OSError, RecordingError) as exc:  # disk full, or the name taken
             self._recording_failed(exc)
 

@@ -28,7 +28,8 @@ from oralscan.sim_twin.jaws.reference import ReferenceSurfaces
 
 __all__ = ["nearest_distances", "chamfer_distance", "coverage", "average_coverage",
            "normalized_auc", "lower_tail_quantile", "is_success", "EpisodeMetrics",
-           "episode_metrics", "SUCCESS_THRESHOLD", "QUANTILE"]
+           "episode_metrics", "SUCCESS_THRESHOLD", "QUANTILE", "SIDE_GROUPS", "CoverageMap",
+           "coverage_map"]
 
 SUCCESS_THRESHOLD = 0.85
 QUANTILE = 0.1
@@ -164,3 +165,82 @@ def episode_metrics(reconstruction: np.ndarray, reference: ReferenceSurfaces, c_
         c_teeth=c_teeth, c_adj_gum=c_gum, auc=normalized_auc(hist, horizon), q10=q10,
         success=is_success(q10), per_tooth=per_tooth, tooth_ids=reference.tooth_ids,
         executed_steps=len(hist), horizon=int(horizon), termination=termination)
+
+
+SIDE_GROUPS = ("occlusal", "buccal", "lingual", "proximal")
+"""Side groups of a tooth sample in a :class:`CoverageMap` (``group`` indexes this; −1 gum): the
+reference's regions merged — occlusal_mesial/distal → occlusal, buccal_* → buccal, lingual_* →
+lingual, mesial / distal → proximal."""
+
+_GROUP_OF_REGION = np.array([0, 0, 1, 1, 2, 2, 3, 3], dtype=np.int8)   # REGIONS index → SIDE_GROUPS
+
+
+def _arch_order_key(fdi: int) -> int:
+    """Position along the arch, from the patient's right third molar to the left one."""
+    quadrant, number = divmod(int(fdi), 10)
+    return -number if quadrant in (1, 4) else number
+
+
+@dataclass(frozen=True)
+class CoverageMap:
+    """Which reference samples a reconstruction covers, laid out for drawing (the report's
+    per-tooth map, :func:`oralscan.runtime.report.load_coverage_map` reads it back).
+
+    Attributes:
+        points: (S, 3) m reference samples in the jaw frame (+z occlusal, +y anterior).
+        arch: (S, 2) m the samples unrolled along the arch: u = arc length of the tooth centres
+            (from the last tooth on the jaw's −x side to the one on its +x side) plus the offset along the arch's tangent at the owner
+            tooth, v = jaw z.
+        tooth: (S,) FDI owner (tooth samples) or adjacent tooth (gum samples).
+        group: (S,) index into :data:`SIDE_GROUPS`, −1 for gum.
+        covered: (S,) bool, a reconstructed point lies within ``tau_cov``.
+        tau_cov: the coverage threshold τ_cov (m).
+    """
+
+    points: np.ndarray
+    arch: np.ndarray
+    tooth: np.ndarray
+    group: np.ndarray
+    covered: np.ndarray
+    tau_cov: float
+
+    def region_coverage(self) -> dict[int, dict[str, float]]:
+        """FDI → {occlusal, buccal, lingual: covered fraction, NaN where a tooth has no sample}."""
+        out: dict[int, dict[str, float]] = {}
+        for t in sorted(set(int(x) for x in self.tooth[self.group >= 0])):
+            row = {}
+            for g, name in enumerate(SIDE_GROUPS[:3]):
+                sel = (self.tooth == t) & (self.group == g)
+                row[name] = float(self.covered[sel].mean()) if np.any(sel) else float("nan")
+            out[t] = row
+        return out
+
+    def save(self, path) -> None:
+        """Write a compressed ``.npz`` (points and arch in float32 m)."""
+        np.savez_compressed(path, points=self.points.astype(np.float32), arch=self.arch.astype(np.float32),
+                            tooth=self.tooth.astype(np.int16), group=self.group.astype(np.int8),
+                            covered=self.covered.astype(bool), tau_cov=np.float64(self.tau_cov))
+
+
+def coverage_map(reconstruction: np.ndarray, reference: ReferenceSurfaces, tau_cov: float) -> CoverageMap:
+    """The :class:`CoverageMap` of ``reconstruction`` (N, 3) m, in the reference's frame."""
+    P = _points(reconstruction, "reconstruction")
+    covered = nearest_distances(reference.points, P) <= tau_cov
+    region = np.asarray(reference.region)
+    group = np.where(region >= 0, _GROUP_OF_REGION[np.clip(region, 0, 7)], -1).astype(np.int8)
+    order = sorted(reference.tooth_ids, key=_arch_order_key)
+    centres = np.array([reference.tooth_centres[reference.tooth_ids.index(t)] for t in order])
+    if len(order) > 1 and centres[0, 0] > centres[-1, 0]:     # run from −x to +x, as the occlusal view
+        order, centres = order[::-1], centres[::-1]
+    xy = centres[:, :2]
+    s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(xy, axis=0), axis=1))])
+    ahead = np.vstack([xy[1:], xy[-1:]]) if len(xy) > 1 else xy + [1.0, 0.0]
+    behind = np.vstack([xy[:1], xy[:-1]]) if len(xy) > 1 else xy
+    tangent = ahead - behind
+    tangent /= np.maximum(np.linalg.norm(tangent, axis=1, keepdims=True), 1e-12)
+    slot = {t: i for i, t in enumerate(order)}
+    k = np.array([slot.get(int(t), 0) for t in reference.tooth])
+    u = s[k] + np.einsum("ij,ij->i", reference.points[:, :2] - xy[k], tangent[k])
+    arch = np.stack([u, reference.points[:, 2]], axis=1)
+    return CoverageMap(np.asarray(reference.points, np.float64), arch, np.asarray(reference.tooth), group,
+                       covered, float(tau_cov))

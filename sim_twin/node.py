@@ -12,8 +12,11 @@ The twin runs the production drivers on simulated hardware:
 * an evaluator: it follows the runtime's ``policy_step`` messages, feeds the coverage tracker with
   exactly the frames the runtime decided on (seen from their true poses), and when the scan is
   over scores the runtime's final reconstruction (``runtime/cloud``) with the paper's metrics —
-  ``metrics.json``, ``coverage.png`` (coverage over steps) and ``reconstruction.png`` (the cloud
-  coloured by per-tooth coverage) in ``--run-dir``.
+  ``metrics.json`` (with per-tooth ``region_coverage``: occlusal / buccal / lingual),
+  ``coverage.png`` (coverage over steps), ``reconstruction.png`` (the cloud coloured by per-tooth
+  coverage, grey outside the reference) and ``coverage_map.npz`` (which reference samples are
+  covered, :class:`~oralscan.sim_twin.metrics.CoverageMap`, drawn by ``oralscan-report``) in
+  ``--run-dir``.
 
 Clock (:class:`SimClock`): the driver and the depth source stamp with ``t0 + simulation time``,
 where ``t0`` is fixed at the first physics step, so joint-state stamps and depth capture stamps are
@@ -56,7 +59,7 @@ from oralscan.runtime.kinematics import Kinematics
 from oralscan.sim_twin.coverage import CoverageConfig, CoverageTracker
 from oralscan.sim_twin.jaws import JawModel, ReferenceSurfaces, generate_jaw, load_teeth3ds
 from oralscan.sim_twin.jaws.splits import HELD_OUT_SEEDS, TRAIN_SEEDS
-from oralscan.sim_twin.metrics import episode_metrics
+from oralscan.sim_twin.metrics import coverage_map, episode_metrics
 from oralscan.sim_twin.mujoco_robot import MujocoRobot
 from oralscan.sim_twin.scanner import SimScanner, SimScannerConfig, depth_to_points
 from oralscan.sim_twin.world import World
@@ -328,24 +331,33 @@ class Evaluator:
         fig.savefig(self.run_dir / "coverage.png", dpi=110)
         plt.close(fig)
         if len(P):
-            # colour each reconstructed point by the final coverage of the nearest tooth
+            # colour each reconstructed point by the final coverage of the nearest tooth; a point
+            # farther than tau_cov from every reference sample (e.g. the distal gum behind the
+            # last molar, which is not reference) is drawn grey, not as a scanned tooth patch
             ref = self.reference
             per = m["per_tooth"]
-            from oralscan.sim_twin.metrics import nearest_distances  # noqa: F401 (same KD search)
             idx = _nearest_index(ref.points, P)
-            tooth = ref.tooth[idx]
-            cov = np.array([per.get(int(t), np.nan) if t else np.nan for t in tooth])
+            inside = np.linalg.norm(ref.points[idx] - P, axis=1) <= self.cov_cfg.tau_cov
+            cov = np.array([per.get(int(t), np.nan) for t in ref.tooth[idx]])
             fig, ax = plt.subplots(figsize=(6, 5))
             ax.scatter(ref.points[:, 0] * 1e3, ref.points[:, 1] * 1e3, s=0.2, c="0.85")
-            sc = ax.scatter(P[:, 0] * 1e3, P[:, 1] * 1e3, s=0.5, c=cov, cmap="RdYlGn", vmin=0, vmax=1)
+            ax.scatter(P[~inside, 0] * 1e3, P[~inside, 1] * 1e3, s=0.5, c="0.55")
+            sc = ax.scatter(P[inside, 0] * 1e3, P[inside, 1] * 1e3, s=0.5, c=cov[inside], cmap="RdYlGn",
+                            vmin=0, vmax=1)
             fig.colorbar(sc, ax=ax, label="per-tooth coverage")
             ax.set_aspect("equal")
             ax.set_xlabel("x (mm)")
             ax.set_ylabel("y (mm)")
-            ax.set_title("reconstruction (occlusal view), grey = reference")
+            ax.set_title("reconstruction (occlusal view); light grey = reference,\n"
+                         "dark grey = reconstruction outside the reference", fontsize=9)
             fig.tight_layout()
             fig.savefig(self.run_dir / "reconstruction.png", dpi=110)
             plt.close(fig)
+        if len(P):
+            cmap = coverage_map(P, self.reference, self.cov_cfg.tau_cov)
+            cmap.save(self.run_dir / "coverage_map.npz")
+            m["region_coverage"] = {str(t): {side: (None if np.isnan(c) else c) for side, c in row.items()}
+                                   for t, row in cmap.region_coverage().items()}   # null: no sample
         (self.run_dir / "metrics.json").write_text(json.dumps(m, indent=2))
 
 
