@@ -462,10 +462,16 @@ def test_shipped_layout_opens_the_panels_on_served_topics():
     topics = _referenced_topics(by_id)
     known = _expected_topics() | _recorded_topics()
     assert topics <= known, f"layout topics neither served nor recorded: {sorted(topics - known)}"
-    assert {"/oralscan/tf", "/oralscan/scanner/depth", "/oralscan/runtime/cloud", "/oralscan/runtime/status",
+    assert {"/tf", "/tf_static", "/oralscan/scanner/depth", "/oralscan/runtime/cloud", "/oralscan/runtime/status",
             "/oralscan/runtime/memory_voxels", "/oralscan/view/voxels", "/oralscan/twin/coverage"} <= topics
     # what the live view derives is live only; everything else the layout uses is also recorded
     assert topics - set(view_topics("oralscan").values()) <= _recorded_topics()
+    # the plots, state transitions and text tabs read recorded topics only: they work on a
+    # recording as well as live (only the 3D view's derived layers are live-only extras)
+    for pid in ids:
+        if not pid.startswith(("3D!", "Tab!")):
+            used = _referenced_topics(by_id[pid])
+            assert used <= _recorded_topics(), f"{pid} reads live-only {sorted(used - _recorded_topics())}"
 
 
 def test_layout_check_catches_a_stale_topic():
