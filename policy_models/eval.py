@@ -21,7 +21,8 @@ the AUC holds it, with the min–max band), ``episodes/<policy>/<jaw>.npz`` (fin
 reconstruction and histories: :func:`recompute_metrics` recomputes the numbers from it) and,
 with ``--mcap``, ``mcap/<policy>/<jaw>.mcap``. The main-table and termination-table rows are
 printed side by side for all policies with the paper's numbers as reference rows. Episodes run
-in parallel on ``--jobs`` processes (spawn); a progress line goes to stderr.
+in parallel on ``--jobs`` processes (spawn); a progress line on stderr moves with every decision
+step of every running episode (:class:`EvalProgress`).
 """
 
 from __future__ import annotations
@@ -34,7 +35,7 @@ import sys
 import time
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 import numpy as np
 
@@ -219,11 +220,47 @@ def _slug(text: str) -> str:
     return "".join(ch if ch.isalnum() or ch in "-_." else "_" for ch in text)
 
 
-def run_episode(task: dict[str, Any]) -> dict[str, Any]:
+class _StepReporter:
+    """Rollout observer: sends ``(task index, step, horizon, c̄)`` after each decision step to
+    ``send`` and passes every call on to ``inner`` (the MCAP observer, or None)."""
+
+    def __init__(self, index: int, horizon: int, send: Callable[[tuple], None], inner: Any = None) -> None:
+        self.index, self.horizon, self.send, self.inner = index, horizon, send, inner
+        self.steps = 0
+
+    def on_tick(self, stamp_ns: int, q: np.ndarray, dq: np.ndarray) -> None:
+        if self.inner is not None:
+            self.inner.on_tick(stamp_ns, q, dq)
+
+    def on_step(self, frame, T_world_scanner: np.ndarray, record, c_bar: float) -> None:
+        if self.inner is not None:
+            self.inner.on_step(frame, T_world_scanner, record, c_bar)
+        self.steps += 1
+        self.send((self.index, self.steps, self.horizon, float(c_bar)))
+
+
+_STEP_QUEUE: Any = None   # in a pool worker: the SimpleQueue that carries step reports home
+
+
+def _init_worker(queue: Any) -> None:
+    """Pool initializer: the worker runs under normal scheduling (a parent that set itself
+    SCHED_FIFO — the fault-injection tests' runtime does — must not make the episodes
+    real-time: they would starve the parent's progress loop) and reports steps on ``queue``."""
+    global _STEP_QUEUE
+    try:
+        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+    except (OSError, AttributeError):     # not Linux, or not permitted: keep the inherited policy
+        pass
+    _STEP_QUEUE = queue
+
+
+def run_episode(task: dict[str, Any], report: Callable[[tuple], None] | None = None) -> dict[str, Any]:
     """One episode (a picklable task → a picklable row); the worker function of the pool.
 
-    Task keys: label, kind, arg (the policy), jaw (:class:`JawRef`), episode (index),
-    settings (:class:`EvalSettings`), out (folder), mcap (bool).
+    Task keys: index (position in the run), label, kind, arg (the policy), jaw (:class:`JawRef`),
+    episode (index), settings (:class:`EvalSettings`), out (folder), mcap (bool). ``report``
+    receives ``(index, step, horizon, c̄)`` after every decision step (in a pool worker: the
+    queue of :func:`_init_worker`).
     """
     settings: EvalSettings = task["settings"]
     cfg = settings.rollout_config(task["episode"])
@@ -231,20 +268,26 @@ def run_episode(task: dict[str, Any]) -> dict[str, Any]:
     policy = make_policy(task["label"], task["kind"], task["arg"], rollout)
     out = Path(task["out"])
     name = f"{task['episode']:03d}_{_slug(task['jaw'].jaw_id)}"
-    observer = None
+    mcap = None
     if task["mcap"]:
-        observer = McapObserver(out / "mcap" / _slug(task["label"]) / f"{name}.mcap",
-                                {"jaw": task["jaw"].jaw_id, "policy": task["label"],
-                                 "horizon": str(settings.horizon), "tau_cov": repr(settings.tau_cov)})
+        mcap = McapObserver(out / "mcap" / _slug(task["label"]) / f"{name}.mcap",
+                            {"jaw": task["jaw"].jaw_id, "policy": task["label"],
+                             "horizon": str(settings.horizon), "tau_cov": repr(settings.tau_cov)})
+    report = report if report is not None else (_STEP_QUEUE.put if _STEP_QUEUE is not None else None)
+    observer = mcap if report is None else _StepReporter(task.get("index", 0), settings.horizon, report, mcap)
     result = None
     try:
         result = rollout.run(policy, task["label"], observer, seed=cfg.seed)
     finally:
-        if observer is not None:
-            observer.close(cloud=None if result is None else result.reconstruction)
+        if mcap is not None:
+            mcap.close(cloud=None if result is None else result.reconstruction)
     npz = result.save_npz(out / "episodes" / _slug(task["label"]) / f"{name}.npz")
-    return _row(result, task, npz.relative_to(out),
-                None if observer is None else observer.path.relative_to(out))
+    return _row(result, task, npz.relative_to(out), None if mcap is None else mcap.path.relative_to(out))
+
+
+def _indexed_episode(task: dict[str, Any]) -> tuple[int, dict[str, Any]]:
+    """Pool worker: ``(task index, row)`` of :func:`run_episode`."""
+    return task["index"], run_episode(task)
 
 
 def _row(r: EpisodeResult, task: dict[str, Any], npz: Path, mcap: Path | None) -> dict[str, Any]:
@@ -367,25 +410,50 @@ def _plot(rows: list[dict[str, Any]], labels: list[str], horizon: int, path: Pat
     plt.close(fig)
 
 
-class _Progress:
-    """A plain progress line on stderr (carriage-return updates on a terminal, lines otherwise)."""
+class EvalProgress:
+    """Progress of an evaluation on ``stream`` (default stderr): updated after every decision step
+    of every running episode (reported from the worker processes) and every finished episode,
+    with the elapsed time and an ETA from the steps done so far (an episode counts ``horizon``
+    steps; one that ends early counts the rest as done). On a terminal the line is rewritten in
+    place; otherwise a line is written per finished episode and at most one step line per
+    ``min_interval_s``."""
 
-    def __init__(self, total: int, stream=sys.stderr) -> None:
-        self.total, self.done, self.t0, self.stream = total, 0, time.monotonic(), stream
-        self.tty = bool(getattr(stream, "isatty", lambda: False)())
-        self._show("")
+    def __init__(self, total: int, horizon: int, stream: Any = None, min_interval_s: float = 1.0) -> None:
+        self.total, self.horizon, self.done = total, horizon, 0
+        self.stream = sys.stderr if stream is None else stream
+        self.tty = bool(getattr(self.stream, "isatty", lambda: False)())
+        self.min_interval_s = min_interval_s
+        self.t0 = time.monotonic()
+        self._running: dict[int, tuple[int, float]] = {}     # task index → (step, c̄)
+        self._last_line = -float("inf")
+        self._show("", force=True)
 
-    def step(self, note: str) -> None:
+    def on_step(self, index: int, step: int, horizon: int, c_bar: float) -> None:
+        """Decision ``step`` (1-based) of task ``index`` is done, with c̄ after it."""
+        self._running[index] = (step, c_bar)
+        self._show("", force=self.tty)
+
+    def on_episode(self, index: int, note: str) -> None:
+        """Task ``index`` has finished (``note``: its result in words)."""
+        self._running.pop(index, None)
         self.done += 1
-        self._show(note)
+        self._show(note, force=True)
 
-    def _show(self, note: str) -> None:
-        el = time.monotonic() - self.t0
-        eta = el / self.done * (self.total - self.done) if self.done else float("nan")
+    def _show(self, note: str, force: bool) -> None:
+        now = time.monotonic()
+        if not force and now - self._last_line < self.min_interval_s:
+            return
+        self._last_line = now
+        el = now - self.t0
+        steps_done = self.done * self.horizon + sum(st for st, _ in self._running.values())
+        steps_all = self.total * self.horizon
+        eta = el / steps_done * (steps_all - steps_done) if steps_done else float("nan")
         width = 24
-        bar = "#" * round(width * self.done / max(self.total, 1))
-        text = (f"oralscan-eval [{bar:<{width}}] {self.done}/{self.total} episodes, {el:.0f} s elapsed"
-                + (f", ~{eta:.0f} s left" if self.done else "") + (f"  {note}" if note else ""))
+        bar = "#" * round(width * steps_done / max(steps_all, 1))
+        running = ", ".join(f"step {st}/{self.horizon} c̄ {100 * c:.0f} %" for st, c in self._running.values())
+        text = (f"oralscan-eval [{bar:<{width}}] {self.done}/{self.total} episodes"
+                + (f" ({running})" if running else "") + f", {el:.0f} s elapsed"
+                + (f", ~{eta:.0f} s left" if steps_done else "") + (f"  {note}" if note else ""))
         self.stream.write(("\r" + text + "\x1b[K") if self.tty else text + "\n")
         if self.tty and self.done == self.total:
             self.stream.write("\n")
@@ -393,8 +461,11 @@ class _Progress:
 
 
 def evaluate(policies: list[str], settings: EvalSettings, out: Path, jobs: int = 1, mcap: bool = False,
-             command: str = "", progress: bool = True) -> dict[str, Any]:
-    """Run every (policy, episode) pair and write the reports; returns the report dict."""
+             command: str = "", progress: bool | EvalProgress = True) -> dict[str, Any]:
+    """Run every (policy, episode) pair and write the reports; returns the report dict.
+
+    ``progress``: True for an :class:`EvalProgress` on stderr, False for none, or one to use
+    (its ``total`` must be the number of (policy, episode) pairs)."""
     out.mkdir(parents=True, exist_ok=True)
     refs = jaw_refs(settings.jaws, settings.arch)
     parsed = []
@@ -410,24 +481,47 @@ def evaluate(policies: list[str], settings: EvalSettings, out: Path, jobs: int =
     tasks = [{"label": label, "kind": kind, "arg": arg, "jaw": refs[i % len(refs)], "episode": i,
               "settings": settings, "out": str(out), "mcap": mcap}
              for i in range(settings.episodes) for label, kind, arg in parsed]
-    bar = _Progress(len(tasks)) if progress else None
+    for index, task in enumerate(tasks):
+        task["index"] = index
+    bar = progress if isinstance(progress, EvalProgress) else (
+        EvalProgress(len(tasks), settings.horizon) if progress else None)
     rows = []
     t0 = time.perf_counter()
 
-    def done(row: dict[str, Any]) -> None:
+    def step(report: tuple) -> None:
+        if bar is not None:
+            bar.on_step(*report)
+
+    def done(row: dict[str, Any], index: int) -> None:
         rows.append(row)
         if bar is not None:
-            bar.step(f"{row['policy']} {row['jaw']}: c̄ {100 * row['avg_cov']:.1f} %, {row['termination']}")
+            bar.on_episode(index, f"{row['policy']} {row['jaw']}: c̄ {100 * row['avg_cov']:.1f} %, {row['termination']}")
 
     if jobs <= 1:
         for task in tasks:
-            done(run_episode(task))
+            done(run_episode(task, step), task["index"])
     else:
         for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
             os.environ.setdefault(var, "1")     # inherited by the spawned workers
-        with mp.get_context("spawn").Pool(processes=jobs) as pool:
-            for row in pool.imap_unordered(run_episode, tasks, chunksize=1):
-                done(row)
+        ctx = mp.get_context("spawn")
+        queue = ctx.SimpleQueue()       # put() writes at once: a step is in the pipe before its row
+
+        def drain() -> None:
+            while not queue.empty():
+                step(queue.get())
+
+        with ctx.Pool(processes=jobs, initializer=_init_worker, initargs=(queue,)) as pool:
+            results = pool.imap_unordered(_indexed_episode, tasks, chunksize=1)
+            remaining = len(tasks)
+            while remaining:
+                try:
+                    index, row = results.next(timeout=0.2)
+                except mp.TimeoutError:
+                    drain()
+                    continue
+                drain()
+                done(row, index)
+                remaining -= 1
     rows.sort(key=lambda r: ([p[0] for p in parsed].index(r["policy"]), r["episode"]))
     labels = [p[0] for p in parsed]
     agg = aggregate(rows, labels)

@@ -363,20 +363,21 @@ def tooth_map_png(cmap: CoverageMap) -> str:
     mm) above the buccal and lingual views (the arch unrolled: along-arch u × height z, mm, same
     left-to-right order as the occlusal view), FDI numbers at the teeth."""
     plt = _pyplot()
+    from matplotlib.colors import to_rgb
     teeth = cmap.teeth
-    colour = np.full(len(cmap.points), _GUM_RGB, dtype=object)
+    colour = np.tile(to_rgb(_GUM_RGB), (len(cmap.points), 1))          # (S, 3) RGB 0..1
     for t in teeth:
         whole = state_of(cmap.coverage(t))
         for g in range(len(SIDES) + 1):
             sel = (cmap.tooth == t) & (cmap.group == g)
-            side_cov = cmap.coverage(t, SIDES[g]) if g < len(SIDES) else float("nan")
-            colour[sel] = _STATE_RGB[state_of(side_cov) if g < len(SIDES) else whole]
+            state = state_of(cmap.coverage(t, SIDES[g])) if g < len(SIDES) else whole
+            colour[sel] = to_rgb(_STATE_RGB[state])
     fig = plt.figure(figsize=(11, 8.2))
     grid = fig.add_gridspec(3, 1, height_ratios=[3.2, 1, 1])
     ax = fig.add_subplot(grid[0])
     P = cmap.points * 1e3
     order = np.argsort(P[:, 2])                      # occlusal surfaces drawn last (on top)
-    ax.scatter(P[order, 0], P[order, 1], c=list(colour[order]), s=2.0, linewidths=0)
+    ax.scatter(P[order, 0], P[order, 1], c=colour[order], s=2.0, linewidths=0)
     for t in teeth:
         c = P[(cmap.tooth == t) & (cmap.group >= 0)].mean(axis=0)
         ax.text(c[0], c[1], str(t), ha="center", va="center", fontsize=8, weight="bold",
@@ -389,7 +390,7 @@ def tooth_map_png(cmap: CoverageMap) -> str:
     for row, side in ((1, "buccal"), (2, "lingual")):
         ax = fig.add_subplot(grid[row])
         sel = cmap.group == SIDES.index(side)
-        ax.scatter(A[sel, 0], A[sel, 1], c=list(colour[sel]), s=2.0, linewidths=0)
+        ax.scatter(A[sel, 0], A[sel, 1], c=colour[sel], s=2.0, linewidths=0)
         for t in teeth:
             at = sel & (cmap.tooth == t)
             if np.any(at):
