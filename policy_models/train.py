@@ -19,7 +19,9 @@ Pipeline (:func:`train`):
    ``bc.std_after`` (``OUT/checkpoints/policy_bc.pt``);
 4. PPO iterations (rollout of ``num_steps_per_env`` steps per env, GAE, ``update``) until
    ``max_iterations`` or the wall-clock budget; each iteration goes to TensorBoard (rsl-rl's
-   logger, under ``OUT/tb``), to ``OUT/curves.csv`` and to a progress line;
+   logger, under ``OUT/tb``), to ``OUT/curves.csv`` and to a progress line (every phase —
+   ``[bc]``, ``[dagger<k>]``, ``[ppo]`` — prints at least once a second while it steps, with an
+   ETA; rsl-rl's model dump and per-iteration block only with ``--verbose``);
 5. every ``save_interval`` iterations and at the end: ``OUT/checkpoints/rsl_latest.pt`` (rsl-rl
    state + curriculum + counters, for ``--resume``) and ``OUT/checkpoints/policy_latest.pt``
    (:mod:`~oralscan.policy_models.export` format); at the end ``OUT/policy.onnx`` (ONNX parity
@@ -37,14 +39,17 @@ still 4 minibatches and 4 epochs.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import csv
+import io
 import json
 import math
 import sys
 import time
+import warnings
 from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 import numpy as np
 import torch
@@ -159,7 +164,8 @@ def make_runner(env: VecScanEnv, cfg: TrainConfig, log_dir: Path | None):
 
 
 # ------------------------------------------------------------------------------------ BC
-def collect_demonstrations(env: ScanEnv, episodes: int, learner=None) -> dict[str, np.ndarray]:
+def collect_demonstrations(env: ScanEnv, episodes: int, learner=None,
+                           on_step: Callable[[int, int], None] | None = None) -> dict[str, np.ndarray]:
     """Episodes of ``env`` labelled by the dense-sweep planner.
 
     Args:
@@ -167,6 +173,7 @@ def collect_demonstrations(env: ScanEnv, episodes: int, learner=None) -> dict[st
         episodes: how many.
         learner: None = the planner drives (behaviour cloning); an actor model = its mean drives
             and the planner, run alongside on the same observations, only labels (DAgger).
+        on_step: called ``(episode index, steps so far in it)`` after every environment step.
 
     Returns:
         {"states": (N, 51, 55, 30) uint8 memory states seen, "proprio": (N, 21) float32,
@@ -177,10 +184,11 @@ def collect_demonstrations(env: ScanEnv, episodes: int, learner=None) -> dict[st
     from tensordict import TensorDict
     states, props, acts, finals = [], [], [], []
     ws = env.cfg.rollout.workspace
-    for _ in range(episodes):
+    for episode in range(episodes):
         memory, proprio = env.reset()
         teacher = DenseSweepPolicy(env.ro.jaw, env.ro.T_world_jaw, ws, env.ro.kinematics)
         done = False
+        steps = 0
         while not done:
             a = np.asarray(teacher.act(env.session.memory.onehot(), proprio), dtype=np.float64)
             states.append(np.array(env.session.memory.states(), dtype=np.uint8))
@@ -193,6 +201,9 @@ def collect_demonstrations(env: ScanEnv, episodes: int, learner=None) -> dict[st
                     a = learner(obs)[0].numpy().astype(np.float64)
             res = env.step(a)
             memory, proprio, done = res.memory, res.proprio, res.done
+            steps += 1
+            if on_step is not None:
+                on_step(episode, steps)
         finals.append(res.info["episode"]["c_bar"])
     return {"states": np.stack(states), "proprio": np.stack(props), "actions": np.stack(acts),
             "c_bar": np.asarray(finals)}
@@ -211,9 +222,11 @@ def _memory_input(states: torch.Tensor, channels: int) -> torch.Tensor:
 
 
 def behaviour_cloning(actor_model, demos: dict[str, np.ndarray], cfg: BCConfig, channels: int,
-                      seed: int = 0, epochs: int | None = None) -> list[float]:
+                      seed: int = 0, epochs: int | None = None,
+                      on_batch: Callable[[int, int], None] | None = None) -> list[float]:
     """Fit the actor's mean to the demonstrations (MSE) for ``epochs`` (default ``cfg.epochs``)
-    passes; returns the mean loss per epoch.
+    passes; returns the mean loss per epoch. ``on_batch`` is called ``(batches done, batches in
+    all epochs)`` after every optimiser step.
 
     The actor trains in train mode (BatchNorm statistics follow the demonstrations) and is left
     in eval mode with its std set to ``cfg.std_after``.
@@ -226,7 +239,10 @@ def behaviour_cloning(actor_model, demos: dict[str, np.ndarray], cfg: BCConfig, 
     opt = torch.optim.Adam(net.parameters(), lr=cfg.learning_rate)
     losses = []
     net.train()
-    for _ in range(cfg.epochs if epochs is None else epochs):
+    n_epochs = cfg.epochs if epochs is None else epochs
+    n_batches = n_epochs * math.ceil(len(act) / cfg.batch_size)
+    batches = 0
+    for _ in range(n_epochs):
         order = torch.randperm(len(act), generator=gen)
         total = 0.0
         for i in range(0, len(order), cfg.batch_size):
@@ -239,6 +255,9 @@ def behaviour_cloning(actor_model, demos: dict[str, np.ndarray], cfg: BCConfig, 
             loss.backward()
             opt.step()
             total += loss.item() * len(idx)
+            batches += 1
+            if on_batch is not None:
+                on_batch(batches, n_batches)
         losses.append(total / len(order))
     net.eval()
     with torch.no_grad():
@@ -311,10 +330,68 @@ def _load_actor(actor_model, path: Path) -> None:
         actor_model.distribution.log_std.copy_(actor.log_std.detach())
 
 
+class PhaseProgress:
+    """A progress line of one training phase (``bc``, ``dagger<k>``, ``ppo``) on ``stream``
+    (default stdout): ``[phase] what done/total unit, elapsed, ~ETA left  note``.
+
+    :meth:`update` prints when ``interval_s`` has passed since the last line (so a phase that
+    updates every step prints about once per ``interval_s``) or when forced; silent when not
+    ``enabled``. The ETA is linear in ``done`` (and, with a ``deadline``, at most the time left
+    before it).
+    """
+
+    def __init__(self, phase: str, total: float, unit: str, enabled: bool = True, stream: Any = None,
+                 interval_s: float = 1.0, deadline: float = math.inf) -> None:
+        self.phase, self.total, self.unit, self.enabled = phase, total, unit, enabled
+        self.stream, self.interval_s, self.deadline = stream, interval_s, deadline
+        self.t0 = time.perf_counter()
+        self._last = -math.inf
+        self.lines = 0
+
+    def update(self, done: float, what: str = "", note: str = "", force: bool = False) -> None:
+        """``done`` of ``total`` units finished (fractions allowed)."""
+        now = time.perf_counter()
+        if not self.enabled or (not force and now - self._last < self.interval_s):
+            return
+        self._last = now
+        el = now - self.t0
+        eta = el / done * max(self.total - done, 0.0) if done > 0 else math.nan
+        if math.isfinite(self.deadline):
+            eta = min(eta, max(self.deadline - now, 0.0)) if math.isfinite(eta) else max(self.deadline - now, 0.0)
+        shown = f"{done:.0f}" if float(done).is_integer() else f"{done:.1f}"
+        text = (f"[{self.phase}] {what + ' ' if what else ''}{shown}/{self.total:.0f} {self.unit}, {el:.0f} s"
+                + (f", ~{eta:.0f} s left" if math.isfinite(eta) else "") + (f"  {note}" if note else ""))
+        print(text, file=self.stream if self.stream is not None else sys.stdout, flush=True)
+        self.lines += 1
+
+
+def _fmt(value: float, spec: str) -> str:
+    """``value`` formatted, or ``—`` before it exists (NaN: no episode finished yet)."""
+    return "—" if not math.isfinite(value) else format(value, spec)
+
+
 def _warm_start(actor_model, env: ScanEnv, cfg: TrainConfig, clone: bool, progress: bool) -> dict[str, Any]:
-    """Behaviour cloning (when ``clone``) then ``dagger_rounds`` DAgger rounds; returns a summary."""
+    """Behaviour cloning (when ``clone``) then ``dagger_rounds`` DAgger rounds; returns a summary.
+    With ``progress``, each phase's collection (per environment step) and fit (per batch) print
+    progress lines with an ETA."""
     bc, tb = cfg.bc, time.perf_counter()
     summary: dict[str, Any] = {"demo_steps": 0, "rounds": []}
+    horizon = env.cfg.rollout.session.horizon
+
+    def collect(phase: str, episodes: int, learner=None) -> dict[str, np.ndarray]:
+        bar = PhaseProgress(phase, episodes, "episodes", progress)
+        bar.update(0, "collect", force=True)
+        new = collect_demonstrations(env, episodes, learner,
+                                     on_step=lambda ep, st: bar.update(ep + min(st / horizon, 0.99), "collect"))
+        bar.update(episodes, "collect", force=True)
+        return new
+
+    def fit(phase: str, data: dict[str, np.ndarray], seed: int, epochs: int | None = None) -> list[float]:
+        bar = PhaseProgress(phase, 1, "", progress)
+        def on_batch(done: int, total: int) -> None:
+            bar.total, bar.unit = total, "batches"
+            bar.update(done, "fit", force=done == total)
+        return behaviour_cloning(actor_model, data, bc, cfg.env.channels, seed, epochs=epochs, on_batch=on_batch)
 
     def done(kind: str, new: dict[str, np.ndarray], losses: list[float]) -> None:
         rd = {"kind": kind, "steps": int(len(new["actions"])), "driver_c_bar": float(new["c_bar"].mean()),
@@ -326,20 +403,32 @@ def _warm_start(actor_model, env: ScanEnv, cfg: TrainConfig, clone: bool, progre
 
     data = None
     if clone:
-        data = collect_demonstrations(env, bc.episodes)
-        done("bc", data, behaviour_cloning(actor_model, data, bc, cfg.env.channels, cfg.seed))
+        data = collect("bc", bc.episodes)
+        done("bc", data, fit("bc", data, cfg.seed))
     for r in range(bc.dagger_rounds):
-        new = collect_demonstrations(env, bc.dagger_episodes, learner=actor_model)
+        new = collect(f"dagger{r + 1}", bc.dagger_episodes, learner=actor_model)
         data = new if data is None else _concat(data, new)
-        done(f"dagger{r + 1}", new,
-             behaviour_cloning(actor_model, data, bc, cfg.env.channels, cfg.seed + r + 1, epochs=bc.dagger_epochs))
+        done(f"dagger{r + 1}", new, fit(f"dagger{r + 1}", data, cfg.seed + r + 1, epochs=bc.dagger_epochs))
     summary["demo_steps"] = 0 if data is None else int(len(data["actions"]))
     summary["wall_s"] = time.perf_counter() - tb
     return summary
 
 
+@contextlib.contextmanager
+def _quiet(verbose: bool):
+    """Unless ``verbose``: swallow what rsl-rl prints (the model dump, its per-iteration block)
+    and the warnings it raises meanwhile; our own progress lines say what matters."""
+    if verbose:
+        yield
+        return
+    with contextlib.redirect_stdout(io.StringIO()), warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        yield
+
+
 def train(cfg: TrainConfig, out: Path, resume: Path | None = None, export: bool = True,
-          tensorboard: bool = True, progress: bool = True, init: Path | None = None) -> TrainResult:
+          tensorboard: bool = True, progress: bool = True, init: Path | None = None,
+          verbose: bool = False) -> TrainResult:
     """Run the pipeline of the module docstring; writes everything under ``out``.
 
     ``init``: start the actor from an export-format checkpoint (e.g. an earlier run's
@@ -353,7 +442,8 @@ def train(cfg: TrainConfig, out: Path, resume: Path | None = None, export: bool 
     (out / "train_config.json").write_text(json.dumps(to_dict(cfg), indent=1), encoding="utf-8")
     curriculum = Curriculum(cfg.curriculum)
     env = VecScanEnv(cfg.num_envs, cfg.env, curriculum, seed=cfg.seed)
-    runner = make_runner(env, cfg, out / "tb" if tensorboard else None)
+    with _quiet(verbose):
+        runner = make_runner(env, cfg, out / "tb" if tensorboard else None)
     alg = runner.alg
     counters: dict[str, Any] = {"iteration": 0, "env_steps": 0, "episodes": 0, "env_time_s": 0.0, "bc": None}
     curves = out / "curves.csv"
@@ -385,12 +475,14 @@ def train(cfg: TrainConfig, out: Path, resume: Path | None = None, export: bool 
         obs = env.get_observations()
         start_it = counters["iteration"]
         last = None
+        bar = PhaseProgress("ppo", cfg.max_iterations, "updates", progress, deadline=deadline)
         while counters["iteration"] - start_it < cfg.max_iterations and time.perf_counter() < deadline:
             it = counters["iteration"]
             ts = time.perf_counter()
             env_s = 0.0
             with torch.inference_mode():
-                for _ in range(cfg.num_steps_per_env):
+                for k in range(cfg.num_steps_per_env):
+                    bar.update(it - start_it + k / cfg.num_steps_per_env, "collect")
                     actions = alg.act(obs)
                     te = time.perf_counter()
                     obs, rewards, dones, extras = env.step(actions)
@@ -402,10 +494,11 @@ def train(cfg: TrainConfig, out: Path, resume: Path | None = None, export: bool 
                 alg.compute_returns(obs)
             loss = alg.update()
             learn_s = time.perf_counter() - tl
-            runner.logger.log(it=it, start_it=start_it, total_it=start_it + cfg.max_iterations,
-                              collect_time=collect_s, learn_time=learn_s, loss_dict=loss,
-                              learning_rate=alg.learning_rate, action_std=alg.actor.output_std,
-                              rnd_weight=None, print_minimal=True)
+            with _quiet(verbose):
+                runner.logger.log(it=it, start_it=start_it, total_it=start_it + cfg.max_iterations,
+                                  collect_time=collect_s, learn_time=learn_s, loss_dict=loss,
+                                  learning_rate=alg.learning_rate, action_std=alg.actor.output_std,
+                                  rnd_weight=None, print_minimal=True)
             counters["iteration"] += 1
             counters["env_steps"] += cfg.num_envs * cfg.num_steps_per_env
             counters["env_time_s"] += env_s
@@ -417,18 +510,17 @@ def train(cfg: TrainConfig, out: Path, resume: Path | None = None, export: bool 
                    "wall_s": round(time.perf_counter() - t0, 2), "episodes": counters["episodes"],
                    "mean_return": _mean(recent, "return"), "c_bar": _mean(recent, "c_bar"),
                    "q10": _mean(recent, "q10"), "success": _mean(recent, "success"), "stage": curriculum.stage,
-                   "learning_rate": alg.learning_rate, "action_std": float(alg.actor.output_std.mean()),
+                   "learning_rate": alg.learning_rate, "action_std": float(alg.actor.output_std.detach().mean()),
                    "value_loss": loss["value"], "surrogate_loss": loss["surrogate"], "entropy": loss["entropy"],
                    "env_steps_per_s": cfg.num_envs * cfg.num_steps_per_env / max(env_s, 1e-9)}
             writer.writerow(row)
             f.flush()
-            if progress:
-                left = (deadline - time.perf_counter()) if math.isfinite(deadline) else float("nan")
-                print(f"[ppo] it {row['iteration']} steps {row['env_steps']} episodes {row['episodes']} "
-                      f"stage {row['stage']} c̄ {row['c_bar']:.3f} q10 {row['q10']:.3f} ret {row['mean_return']:.1f} "
-                      f"std {row['action_std']:.3f} lr {row['learning_rate']:.2e} "
-                      f"({collect_s:.1f}+{learn_s:.1f} s, env {row['env_steps_per_s']:.0f} steps/s, "
-                      f"{left:.0f} s left)", flush=True)
+            bar.update(counters["iteration"] - start_it, "updated",
+                       f"steps {row['env_steps']} episodes {row['episodes']} stage {row['stage']} "
+                       f"c̄ {_fmt(row['c_bar'], '.3f')} q10 {_fmt(row['q10'], '.3f')} "
+                       f"ret {_fmt(row['mean_return'], '.1f')} std {row['action_std']:.3f} "
+                       f"lr {row['learning_rate']:.2e} ({collect_s:.1f}+{learn_s:.1f} s, "
+                       f"env {row['env_steps_per_s']:.0f} steps/s)", force=True)
             if counters["iteration"] % cfg.save_interval == 0:
                 last = _save(runner, env, cfg, ckpt_dir, counters)
     last = _save(runner, env, cfg, ckpt_dir, counters)
@@ -468,6 +560,8 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--no-export", action="store_true", help="do not export policy.onnx at the end")
     p.add_argument("--no-tensorboard", action="store_true", help="no TensorBoard logs")
     p.add_argument("--quiet", action="store_true", help="no progress lines")
+    p.add_argument("--verbose", action="store_true",
+                   help="also print rsl-rl's model summary, its per-iteration block and warnings")
     return p
 
 
@@ -504,7 +598,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"oralscan-train: {exc}", file=sys.stderr)
         return 2
     res = train(cfg, args.out, resume=args.resume, export=not args.no_export, tensorboard=not args.no_tensorboard,
-                progress=not args.quiet, init=args.init)
+                progress=not args.quiet, init=args.init, verbose=args.verbose)
     print(f"oralscan-train: {res.iterations} updates, {res.env_steps} env steps, {res.episodes} episodes, "
           f"curriculum stage {res.stage}, {res.wall_s:.0f} s wall, env {res.env_steps_per_s:.1f} steps/s; "
           f"checkpoint {res.checkpoint}" + (f", policy {res.onnx}" if res.onnx else ""))
