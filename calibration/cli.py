@@ -58,6 +58,7 @@ from .handeye import HandEyeDegenerateError
 from .offline import solve_views, verify_views
 from .plan import PlanError, plan_poses
 from .recording import CollectRecording, CollectedData, load_views
+from oralscan.drivers.cli_common import finish_parser, shared_options
 
 __all__ = ["main"]
 
@@ -104,7 +105,6 @@ def _parser() -> argparse.ArgumentParser:
         sp.add_argument("--quiet", action="store_true", help="no progress display")
 
     c = sub.add_parser("collect", help="plan and record calibration views (moves the robot)")
-    common(c)
     c.add_argument("--robot", choices=("twin", "fr3"), required=True,
                    help="twin: start the twin as a child process; fr3: the real drivers")
     c.add_argument("--runtime-config", type=Path, default=None,
@@ -117,7 +117,6 @@ def _parser() -> argparse.ArgumentParser:
     c.add_argument("--seed", type=int, default=0, help="twin only: scanner noise seed")
 
     s = sub.add_parser("solve", help="solve and refine X from a recording; write the calibration TOML")
-    common(s)
     s.add_argument("recording", type=Path)
     s.add_argument("--out", type=Path, required=True, help="calibration TOML to write")
     s.add_argument("--method", default=None, help="AX = XB solver (overrides [solve].method)")
@@ -125,12 +124,12 @@ def _parser() -> argparse.ArgumentParser:
                    help="twin only: the true [scanner_mount] TOML, to report the error against it")
 
     v = sub.add_parser("verify", help="measure a calibration file on fresh views")
-    common(v)
     v.add_argument("recording", type=Path)
     v.add_argument("--calibration", type=Path, required=True, help="calibration TOML to check")
     v.add_argument("--truth", type=Path, default=None,
                    help="twin only: the true [scanner_mount] TOML, to report the error against it")
-    return p
+    shared_options(p, [c, s, v], common)      # before or after the subcommand
+    return finish_parser(p)
 
 
 # -------------------------------------------------------------------------------- helpers

@@ -46,6 +46,7 @@ from oralscan.sim_twin.coverage import CoverageConfig
 from oralscan.sim_twin.jaws import HELD_OUT_SEEDS, TRAIN_SEEDS, JawModel, ReferenceSurfaces, jaws_from_spec
 from oralscan.sim_twin.metrics import EpisodeMetrics, episode_metrics
 from oralscan.sim_twin.rollout import EpisodeResult, LockstepRollout, RolloutConfig
+from oralscan.drivers.cli_common import finish_parser
 
 __all__ = ["PAPER_MAIN", "PAPER_TERMINATION", "JawRef", "EvalSettings", "parse_policy", "jaw_refs",
            "make_policy", "run_episode", "aggregate", "format_tables", "recompute_metrics",
@@ -577,7 +578,7 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--reference-spacing", type=float, default=RolloutConfig().reference_spacing,
                    help="reference-surface sample spacing in m")
     p.add_argument("--quiet", action="store_true", help="no progress line")
-    return p
+    return finish_parser(p)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -41,6 +41,7 @@ from oralscan.drivers.config import ConfigError, from_dict, to_dict
 from oralscan.policy_models.network import Actor, ActorCritic, NetworkConfig
 from oralscan.runtime.observation import OBS_SPEC
 from oralscan.runtime.policy import OnnxPolicy, spec_metadata
+from oralscan.drivers.cli_common import finish_parser
 
 __all__ = ["CHECKPOINT_FORMAT", "PARITY_TOL", "ExportError", "config_hash", "save_checkpoint",
            "load_checkpoint", "export_actor", "export_checkpoint", "export_random_policy",
@@ -240,7 +241,7 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="oralscan-export", description=__doc__.split("\n")[0])
     parser.add_argument("checkpoint", type=Path, help="torch checkpoint (format: see oralscan.policy_models.export)")
     parser.add_argument("out", type=Path, help="ONNX file to write")
-    args = parser.parse_args(argv)
+    args = finish_parser(parser).parse_args(argv)
     try:
         path = export_checkpoint(args.checkpoint, args.out)
     except ExportError as exc:

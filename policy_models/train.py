@@ -59,6 +59,7 @@ from oralscan.policy_models.export import config_hash, export_actor, save_checkp
 from oralscan.policy_models.rsl_models import to_actor_critic
 from oralscan.sim_twin.curriculum import Curriculum, CurriculumConfig
 from oralscan.sim_twin.env import EnvConfig, ScanEnv, VecScanEnv
+from oralscan.drivers.cli_common import finish_parser
 
 __all__ = ["PPOConfig", "BCConfig", "TrainConfig", "TrainResult", "rsl_config", "make_runner",
            "behaviour_cloning", "collect_demonstrations", "train", "plot_curves", "main"]
@@ -562,7 +563,7 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--quiet", action="store_true", help="no progress lines")
     p.add_argument("--verbose", action="store_true",
                    help="also print rsl-rl's model summary, its per-iteration block and warnings")
-    return p
+    return finish_parser(p)
 
 
 def config_from_args(args: argparse.Namespace) -> TrainConfig:

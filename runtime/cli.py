@@ -48,6 +48,7 @@ from oralscan.runtime.sd_notify import Notifier
 from oralscan.runtime.service import RuntimeService, RunSummary
 from oralscan.runtime.state_machine import ScanState
 from oralscan.runtime.ticker import set_realtime_priority
+from oralscan.drivers.cli_common import finish_parser
 
 __all__ = ["main", "free_port"]
 
@@ -78,7 +79,7 @@ def _parser() -> argparse.ArgumentParser:
                    help="Zenoh endpoint to connect to (repeatable; overrides [bus].connect)")
     p.add_argument("--horizon", type=int, default=None, help="override [session].horizon (decisions)")
     p.add_argument("--quiet", action="store_true", help="no progress line")
-    return p
+    return finish_parser(p)
 
 
 def _load(args: argparse.Namespace) -> tuple[RuntimeConfig, OnnxPolicy, Kinematics]:

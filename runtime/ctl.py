@@ -2,7 +2,8 @@
 
 Examples::
 
-    oralscan-ctl --connect tcp/127.0.0.1:7447 status
+    oralscan-ctl --connect tcp/127.0.0.1:7447 status     # options before or after the subcommand
+    oralscan-ctl status --connect tcp/127.0.0.1:7447
     oralscan-ctl start --params '{"jaw": "held-out:0"}'
     oralscan-ctl stop
     oralscan-ctl reset
@@ -24,6 +25,7 @@ from typing import Any
 
 from oralscan.drivers import bus, protocol
 from oralscan.drivers.protocol import Keys, ProtocolError
+from oralscan.drivers.cli_common import finish_parser, shared_options
 
 __all__ = ["main", "status_to_dict", "STATE_NAMES"]
 
@@ -51,10 +53,6 @@ def status_to_dict(msg: Any) -> dict[str, Any]:
 
 def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="oralscan-ctl", description=__doc__.split("\n\n")[0])
-    p.add_argument("--connect", action="append", default=None,
-                   help="Zenoh endpoint of the runtime (repeatable; default tcp/127.0.0.1:7447)")
-    p.add_argument("--namespace", default="oralscan", help="bus namespace (default oralscan)")
-    p.add_argument("--timeout", type=float, default=3.0, help="seconds to wait for a reply")
     sub = p.add_subparsers(dest="command", required=True)
     start = sub.add_parser("start", help="start a scan")
     start.add_argument("--params", default="{}",
@@ -66,7 +64,14 @@ def _parser() -> argparse.ArgumentParser:
     estop.add_argument("--release", action="store_true", help="release the e-stop input")
     estop.add_argument("--reason", default="operator", help="reason recorded with the e-stop")
     sub.add_parser("recover", help="FR3 driver: automatic error recovery")
-    return p
+
+    def bus_options(ap: argparse.ArgumentParser) -> None:
+        ap.add_argument("--connect", action="append", default=None,
+                        help="Zenoh endpoint of the runtime (repeatable; default tcp/127.0.0.1:7447)")
+        ap.add_argument("--namespace", default="oralscan", help="bus namespace (default oralscan)")
+        ap.add_argument("--timeout", type=float, default=3.0, help="seconds to wait for a reply")
+    shared_options(p, list(sub.choices.values()), bus_options)   # before or after the subcommand
+    return finish_parser(p)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -69,6 +69,7 @@ from oralscan.runtime.runtime_config import CONFIG_DIR, load_runtime_config
 from oralscan.runtime.view_scene import (colour_ramp, evenly, frustum_segments, nearest_tooth_coverage,
                                          point_density)
 from oralscan.runtime.workspace import WorkspaceConfig
+from oralscan.drivers.cli_common import finish_parser
 
 __all__ = ["LiveViewConfig", "LiveView", "RAW_TOPICS", "view_topics", "enum_names", "frustum_update",
            "cloud_message", "voxel_update", "open_bus", "main"]
@@ -493,7 +494,7 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--host", default=None, help="WebSocket bind address (default 127.0.0.1)")
     p.add_argument("--port", type=int, default=None, help="WebSocket port (default 8765; 0 = any free port)")
     p.add_argument("--wait-s", type=float, default=120.0, help="how long to retry --connect at start, s")
-    return p
+    return finish_parser(p)
 
 
 def _load(args: argparse.Namespace) -> tuple[LiveViewConfig, Keys, WorkspaceConfig]:

@@ -51,6 +51,7 @@ from oralscan.runtime.runtime_config import RuntimeConfig, pose_matrix_from_conf
 from oralscan.runtime.safety import Supervisor, WorkspaceFrame
 from oralscan.runtime.service import JOINT_RING_CAPACITY
 from oralscan.runtime.session import DecisionGate, ScanSession
+from oralscan.drivers.cli_common import finish_parser
 
 __all__ = ["Difference", "ReplayReport", "ReplayError", "replay", "main"]
 
@@ -301,7 +302,7 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--atol", type=float, default=1e-6, help="absolute tolerance (default 1e-6)")
     p.add_argument("--rtol", type=float, default=1e-5, help="relative tolerance (default 1e-5)")
     p.add_argument("--json", action="store_true", help="print the report as JSON")
-    return p
+    return finish_parser(p)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -43,6 +43,7 @@ from oralscan.drivers import protocol
 from oralscan.drivers.protocol import Keys
 from oralscan.drivers.protocol import ProtocolError
 from oralscan.runtime.recorder import RecordingError, read_raw
+from oralscan.drivers.cli_common import finish_parser
 
 __all__ = ["SECTIONS", "SUCCESS_Q10", "THIN", "STATES", "SIDES", "SafetyRow", "FaultRow", "CoverageMap",
            "RunData", "load_coverage_map", "state_of", "load_run", "render_report", "write_report", "main"]
@@ -652,7 +653,7 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="oralscan-report", description=__doc__.split("\n\n")[0])
     p.add_argument("run_dir", type=Path, help="a run folder written by oralscan-runtime")
     p.add_argument("--namespace", default="oralscan", help="bus namespace of the recording's topics")
-    args = p.parse_args(argv)
+    args = finish_parser(p).parse_args(argv)
     try:
         out = write_report(args.run_dir, args.namespace)
     except (FileNotFoundError, ValueError) as exc:

@@ -63,6 +63,7 @@ from oralscan.sim_twin.metrics import coverage_map, episode_metrics
 from oralscan.sim_twin.mujoco_robot import MujocoRobot
 from oralscan.sim_twin.scanner import SimScanner, SimScannerConfig, depth_to_points
 from oralscan.sim_twin.world import World
+from oralscan.drivers.cli_common import finish_parser
 
 __all__ = ["SimClock", "TwinArm", "TwinDepthSource", "Evaluator", "resolve_jaw", "inject_key", "main"]
 
@@ -432,7 +433,7 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0, help="scanner noise seed")
     p.add_argument("--realtime-priority", type=int, default=0, metavar="N",
                    help="SCHED_FIFO priority of the arm's 1 kHz driver thread (0: normal scheduling)")
-    return p
+    return finish_parser(p)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -84,6 +84,7 @@ from oralscan.drivers.fr3.robot_interface import (
 )
 from oralscan.drivers.fr3.streamer import JointStreamer
 from oralscan.drivers.protocol import Keys, ProtocolError
+from oralscan.drivers.cli_common import finish_parser, robot_address
 
 __all__ = ["BusClock", "DriverStats", "FR3Driver", "main"]
 
@@ -538,7 +539,8 @@ class FR3Driver:
 def _parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="oralscan-fr3-driver",
                                  description="Drive a Franka Research 3 from the OralScan bus (pylibfranka, 1 kHz).")
-    ap.add_argument("--robot-ip", required=True, help="FCI address of the FR3 control box")
+    ap.add_argument("--robot-ip", required=True, type=robot_address,
+                    help="FCI address of the FR3 control box: an IP address or a host name")
     ap.add_argument("--config", default=None, help="driver TOML (default: the shipped driver.toml)")
     ap.add_argument("--namespace", default="oralscan", help="bus namespace (default oralscan)")
     ap.add_argument("--listen", action="append", default=[], metavar="ENDPOINT",
@@ -546,7 +548,7 @@ def _parser() -> argparse.ArgumentParser:
     ap.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
                     help="Zenoh endpoint to connect to; repeatable")
     ap.add_argument("--mode", default="peer", choices=("peer", "client"), help="Zenoh mode")
-    return ap
+    return finish_parser(ap)
 
 
 def main(argv: Sequence[str] | None = None) -> int:

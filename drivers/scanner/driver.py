@@ -41,6 +41,7 @@ from oralscan.drivers.protocol import Keys, ProtocolError
 
 from .mcap_reader import RecordingError
 from .source import DepthSource, SourceError, load_source, parse_source_args
+from oralscan.drivers.cli_common import finish_parser
 
 __all__ = ["DriverStats", "ScannerDriver", "main"]
 
@@ -216,7 +217,7 @@ def _parser() -> argparse.ArgumentParser:
                     help="never drop frames: the source waits for the publisher")
     ap.add_argument("--wait-subscriber", type=float, default=0.0, metavar="SECONDS",
                     help="wait up to SECONDS for a depth subscriber before streaming")
-    return ap
+    return finish_parser(ap)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
