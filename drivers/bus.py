@@ -34,7 +34,7 @@ from .protocol import Keys, ProtocolError
 
 __all__ = [
     "endpoint", "open_session", "wait_for_peers", "encoding_for", "Publisher", "LatchedPublisher", "Received",
-    "subscribe", "fetch_latched", "LatestSlot", "RingBuffer", "declare_alive", "LivelinessWatcher", "request",
+    "subscribe", "subscribe_latched", "fetch_latched", "LatestSlot", "RingBuffer", "declare_alive", "LivelinessWatcher", "request",
     "reply", "SecuritySource", "source_text",
 ]
 
@@ -274,6 +274,24 @@ def subscribe(session: zenoh.Session, key: str, typename: str,
 
     return session.declare_subscriber(key, on_sample)
 
+
+def subscribe_latched(session: zenoh.Session, key: str, typename: str, sink: Callable[[Received], None]):
+    """Like :func:`subscribe`, and also fetch the cached last sample of every
+    :class:`LatchedPublisher` on ``key`` — those already there and those that appear later
+    (a Zenoh advanced subscriber with history and late-publisher detection, as
+    zenoh-bridge-ros2dds serves a transient-local ROS reader). Returns the subscriber
+    (``undeclare()`` it)."""
+    import zenoh.ext
+    protocol.msg_class(typename)
+
+    def on_sample(sample: zenoh.Sample) -> None:
+        if sample.kind != zenoh.SampleKind.PUT:
+            return
+        sink(Received(str(sample.key_expr), typename, sample.payload.to_bytes(), _schema_text(sample.encoding),
+                      time.time_ns()))
+
+    return zenoh.ext.declare_advanced_subscriber(
+        session, key, on_sample, history=zenoh.ext.HistoryConfig(detect_late_publishers=True))
 
 def fetch_latched(session: zenoh.Session, key: str, typename: str, sink: Callable[[Received], None],
                   timeout_s: float = 1.0) -> int:

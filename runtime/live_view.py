@@ -20,7 +20,7 @@ session and a recording alike):
 
 - the bus topics as they are (:data:`RAW_TOPICS`), ros2msg schema + CDR, topic = key with a
   leading ``/``: the TF tree on ``/tf`` (base → flange, base → tcp_target) and ``/tf_static``
-  (world → base, flange → scanner → tcp; latched: fetched at start), the depth image ``/<ns>/scanner/depth`` (sensor_msgs/Image 32FC1),
+  (world → base, flange → scanner → tcp; latched: fetched however late the view starts), the depth image ``/<ns>/scanner/depth`` (sensor_msgs/Image 32FC1),
   ``camera_info``, ``runtime/status``, ``runtime/tcp_target``, ``runtime/policy_step``,
   ``runtime/safety_event``, ``runtime/cloud``, ``runtime/memory_voxels`` (the memory's occupied
   and frontier voxels, ``oralscan_msgs/msg/MemoryVoxels``), ``arm/joint_states``,
@@ -281,9 +281,9 @@ class LiveView:
         for name in RAW_TOPICS:
             key = getattr(k, name)
             sink = self._events.put if name == "safety_event" else self._slots[name].put
-            self._subs.append(bus.subscribe(self._session, key, k.typename(key), sink))
-        # /tf_static is published once: a view started after the runtime asks for the latched value
-        bus.fetch_latched(self._session, k.tf_static, protocol.TF_MESSAGE, self._slots["tf_static"].put)
+            # /tf_static is published once, latched: a view that comes later fetches it
+            subscribe = bus.subscribe_latched if name == "tf_static" else bus.subscribe
+            self._subs.append(subscribe(self._session, key, k.typename(key), sink))
         self._thread.start()
         return self.port
 

@@ -9,8 +9,6 @@ import threading
 import time
 
 import numpy as np
-import zenoh
-import zenoh.ext
 
 from oralscan.drivers import bus, protocol
 from oralscan.drivers.protocol import Keys
@@ -54,16 +52,15 @@ def test_static_tf_published_once_reaches_late_joiners():
         assert [(p, c) for _, p, c, _ in items] == [("world", "base"), ("flange", "scanner")]
         np.testing.assert_allclose(items[0][3][:3, 3], [0.1, 0.2, 0.3])
         # the advanced publisher's cache, as zenoh-bridge-ros2dds's advanced subscriber with history
-        history: list[bytes] = []
+        history: list[bus.Received] = []
         arrived = threading.Event()
 
-        def on_sample(sample: zenoh.Sample) -> None:
-            history.append(sample.payload.to_bytes())
+        def on_sample(r: bus.Received) -> None:
+            history.append(r)
             arrived.set()
-        adv_sub = zenoh.ext.declare_advanced_subscriber(
-            late, "tf_static", on_sample, history=zenoh.ext.HistoryConfig(detect_late_publishers=True))
+        adv_sub = bus.subscribe_latched(late, "tf_static", protocol.TF_MESSAGE, on_sample)
         assert arrived.wait(10.0)
-        assert history[0] == sent
+        assert history[0].payload == sent
     finally:
         if adv_sub is not None:
             adv_sub.undeclare()
@@ -72,3 +69,33 @@ def test_static_tf_published_once_reaches_late_joiners():
         if late is not None:
             late.close()
         pub_session.close()
+
+
+def test_a_subscriber_declared_before_the_publisher_connects_still_gets_the_static_tf():
+    """The live view's case: it subscribes, then the runtime comes up and publishes once."""
+    port = free_port()
+    view = bus.open_session(listen=[bus.endpoint(port)])
+    runtime = None
+    latched = None
+    sub = None
+    try:
+        got: list[bus.Received] = []
+        arrived = threading.Event()
+
+        def on_sample(r: bus.Received) -> None:
+            got.append(r)
+            arrived.set()
+        sub = bus.subscribe_latched(view, "tf_static", protocol.TF_MESSAGE, on_sample)
+        runtime = bus.open_session(connect=[bus.endpoint(port)])
+        latched = bus.LatchedPublisher(runtime, "tf_static", protocol.TF_MESSAGE)
+        sent = latched.put(_static_msg())        # perhaps before the sessions have met
+        assert arrived.wait(10.0)
+        assert got[0].payload == sent
+    finally:
+        if sub is not None:
+            sub.undeclare()
+        if latched is not None:
+            latched.close()
+        if runtime is not None:
+            runtime.close()
+        view.close()
