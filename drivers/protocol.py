@@ -252,6 +252,7 @@ QUERY_TYPES: Mapping[str, tuple[str, str]] = {
     "status_query": (STRING, RUNTIME_STATUS),
     "reset": (STRING, RUNTIME_STATUS),
     "arm_recover": (STRING, ARM_STATUS),
+    "tf_static": (STRING, TF_MESSAGE),        # the latched /tf_static (bus.LatchedPublisher), empty request
 }
 """Keys attribute name → (request type, reply type) of each query; an empty request is allowed."""
 

@@ -196,9 +196,12 @@ def test_acl_denies_by_default_and_grants_commands_to_the_runtime_only():
     # who receives commands: the drivers, viewers, and the runtime itself (it watches its own key)
     assert {r for r in roles if _allowed(acl, r, "egress", "put", KEYS.joint_command)} == {
         "arm_driver", "twin", "operator", "monitor", "runtime"}
-    # Nothing grants anything outside the namespace, and every grant names a real key.
+    # Nothing grants anything outside the namespace but ROS 2's global TF names (the keys
+    # zenoh-bridge-ros2dds maps to /tf and /tf_static), and every grant names a real key.
     for rule in acl["rules"]:
-        assert all(k.startswith(KEYS.namespace + "/") for k in rule["key_exprs"])
+        assert all(k.startswith(KEYS.namespace + "/") or k in ("tf", "tf_static") for k in rule["key_exprs"])
+    assert {r for r in roles if _allowed(acl, r, "ingress", "put", KEYS.tf_static)} == {"runtime"}
+    assert {r for r in roles if _allowed(acl, r, "ingress", "declare_queryable", KEYS.tf_static)} == {"runtime"}
     for grant in ROLE_GRANTS.values():
         for name in grant.publish + grant.subscribe:
             assert name in p.TOPIC_TYPES
