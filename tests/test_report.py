@@ -139,7 +139,7 @@ def test_a_tooth_left_unscanned_reads_missed_on_every_side(run_dir: Path):
     arrays["covered"] |= arrays["tooth"] == teeth[0]                       # the first: all of it
     np.savez_compressed(run_dir / "coverage_map.npz", **arrays)
     chips = _chips(_sections(write_report(run_dir).read_text())["tooth-map"])
-    assert chips[best] == {"tooth": str(best), "state": "missed", **{s: "missed" for s in SIDES}}
+    assert chips[best] == {"state": "missed", **{s: "missed" for s in SIDES}}
     assert chips[teeth[0]]["state"] == "covered"
     assert all(chips[teeth[0]][s] == "covered" for s in SIDES if np.isfinite(cmap.coverage(teeth[0], s)))
 
