@@ -74,9 +74,10 @@ def test_safety_events_and_cloud_come_from_the_recording(run_dir: Path):
     run = load_run(run_dir)
     assert run.recording_error is None
     assert run.cloud is not None and run.cloud.shape[1] == 3 and len(run.cloud) > 0
+    page = render_report(run)
     for row in run.safety:
         assert row.activations >= 1 and row.first_s <= row.last_s
-        assert row.rule in render_report(run)
+        assert row.rule in page
 
 
 def test_hardware_run_without_metrics_still_has_every_section(run_dir: Path):
@@ -135,13 +136,14 @@ def test_a_tooth_left_unscanned_reads_missed_on_every_side(run_dir: Path):
     with np.load(run_dir / "coverage_map.npz") as z:
         arrays = dict(z)
     best = max(teeth, key=cmap.coverage)
-    arrays["covered"] = arrays["covered"] & (arrays["tooth"] != best)      # that tooth: nothing covered
-    arrays["covered"] |= arrays["tooth"] == teeth[0]                       # the first: all of it
+    other = next(t for t in teeth if t != best)
+    arrays["covered"] = arrays["covered"] & (arrays["tooth"] != best)      # the best tooth: nothing covered
+    arrays["covered"] |= arrays["tooth"] == other                          # another: all of it
     np.savez_compressed(run_dir / "coverage_map.npz", **arrays)
     chips = _chips(_sections(write_report(run_dir).read_text())["tooth-map"])
     assert chips[best] == {"state": "missed", **{s: "missed" for s in SIDES}}
-    assert chips[teeth[0]]["state"] == "covered"
-    assert all(chips[teeth[0]][s] == "covered" for s in SIDES if np.isfinite(cmap.coverage(teeth[0], s)))
+    assert chips[other]["state"] == "covered"
+    assert all(chips[other][s] == "covered" for s in SIDES if np.isfinite(cmap.coverage(other, s)))
 
 
 def test_times_count_from_the_recording_start_and_tf_is_on_the_bridge_keys(run_dir: Path):
