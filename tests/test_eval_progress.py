@@ -17,7 +17,7 @@ class Recorder(ev.EvalProgress):
 
     def __init__(self, total: int, horizon: int) -> None:
         self.calls: list[tuple] = []
-        super().__init__(total, horizon, stream=io.StringIO())
+        super().__init__(total, horizon, stream=io.StringIO(), min_interval_s=0.0)   # a line per report
 
     def on_step(self, index, step, horizon, c_bar):
         self.calls.append(("step", index, step))
@@ -41,8 +41,10 @@ def _check(rec: Recorder, report: dict, tasks: int) -> None:
         # every decision step, in order, then the episode
         assert mine == [("step", index, s) for s in range(1, steps[index] + 1)] + [("episode", index)]
     assert rec.done == tasks
-    text = rec.stream.getvalue()
-    assert f"{tasks}/{tasks} episodes" in text and "step 1/" in text
+    lines = rec.stream.getvalue().splitlines()
+    assert len(lines) == 1 + len(rec.calls)                    # the opening line, then one per report
+    assert f"{tasks}/{tasks} episodes" in lines[-1]
+    assert any("step 1/" in line for line in lines[1:])
 
 
 def test_progress_reports_every_decision_step(tmp_path):
