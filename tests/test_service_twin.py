@@ -185,9 +185,10 @@ def test_recording_reads_back_every_topic_decodable_in_log_time_order():
     expected = {"/oralscan/arm/joint_states", "/oralscan/arm/joint_command", "/oralscan/arm/status",
                 "/oralscan/scanner/depth", "/oralscan/scanner/camera_info", "/oralscan/runtime/status",
                 "/oralscan/runtime/tcp_target", "/oralscan/runtime/policy_step",
-                "/oralscan/runtime/safety_event", "/oralscan/runtime/cloud", "/oralscan/tf",
+                "/oralscan/runtime/safety_event", "/oralscan/runtime/cloud", "/tf", "/tf_static",
                 "/oralscan/runtime/scan/start"}
     assert expected <= set(topics), sorted(expected - set(topics))
+    assert topics["/tf_static"] == 1                   # sent once, latched
     assert topics["/oralscan/runtime/policy_step"] == json.loads(
         (scan.run_dir / "runtime_summary.json").read_text())["steps"]
     assert out_of_order == 0
