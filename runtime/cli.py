@@ -53,6 +53,7 @@ from oralscan.runtime.sd_notify import Notifier
 from oralscan.runtime.service import RuntimeService, RunSummary
 from oralscan.runtime.state_machine import ScanState
 from oralscan.runtime.ticker import set_realtime_priority
+from oralscan.drivers.cli_common import finish_parser
 
 __all__ = ["main", "free_port"]
 
@@ -86,7 +87,7 @@ def _parser() -> argparse.ArgumentParser:
     add_security_arguments(p, real_arm=True)
     p.add_argument("--twin-security", type=Path, default=None, metavar="FILE",
                    help="twin only, hardened bus: the twin child's own [security] file (role twin)")
-    return p
+    return finish_parser(p)
 
 
 def _load(args: argparse.Namespace) -> tuple[RuntimeConfig, OnnxPolicy, Kinematics]:

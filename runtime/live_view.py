@@ -19,8 +19,8 @@ Channels (the bus topics keep their recording names, so ``docs/foxglove_layout.j
 session and a recording alike):
 
 - the bus topics as they are (:data:`RAW_TOPICS`), ros2msg schema + CDR, topic = key with a
-  leading ``/``: the TF tree ``/<ns>/tf`` (world → base → flange → scanner → tcp, base →
-  tcp_target), the depth image ``/<ns>/scanner/depth`` (sensor_msgs/Image 32FC1),
+  leading ``/``: the TF tree on ``/tf`` (base → flange, base → tcp_target) and ``/tf_static``
+  (world → base, flange → scanner → tcp; latched: fetched however late the view starts), the depth image ``/<ns>/scanner/depth`` (sensor_msgs/Image 32FC1),
   ``camera_info``, ``runtime/status``, ``runtime/tcp_target``, ``runtime/policy_step``,
   ``runtime/safety_event``, ``runtime/cloud``, ``runtime/memory_voxels`` (the memory's occupied
   and frontier voxels, ``oralscan_msgs/msg/MemoryVoxels``), ``arm/joint_states``,
@@ -71,11 +71,12 @@ from oralscan.runtime.runtime_config import CONFIG_DIR, load_runtime_config
 from oralscan.runtime.view_scene import (colour_ramp, evenly, frustum_segments, nearest_tooth_coverage,
                                          point_density)
 from oralscan.runtime.workspace import WorkspaceConfig
+from oralscan.drivers.cli_common import finish_parser
 
 __all__ = ["LiveViewConfig", "LiveView", "RAW_TOPICS", "view_topics", "enum_names", "frustum_update",
            "cloud_message", "voxel_update", "open_bus", "main"]
 
-RAW_TOPICS: tuple[str, ...] = ("tf", "depth", "camera_info", "status", "tcp_target", "policy_step",
+RAW_TOPICS: tuple[str, ...] = ("tf", "tf_static", "depth", "camera_info", "status", "tcp_target", "policy_step",
                                "safety_event", "cloud", "memory_voxels", "joint_states", "arm_status",
                                "contact", "tooth_coverage")
 """``Keys`` attributes of the bus topics the view republishes unchanged."""
@@ -282,7 +283,9 @@ class LiveView:
         for name in RAW_TOPICS:
             key = getattr(k, name)
             sink = self._events.put if name == "safety_event" else self._slots[name].put
-            self._subs.append(bus.subscribe(self._session, key, k.typename(key), sink))
+            # /tf_static is published once, latched: a view that comes later fetches it
+            subscribe = bus.subscribe_latched if name == "tf_static" else bus.subscribe
+            self._subs.append(subscribe(self._session, key, k.typename(key), sink))
         self._thread.start()
         return self.port
 
@@ -496,7 +499,7 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--port", type=int, default=None, help="WebSocket port (default 8765; 0 = any free port)")
     p.add_argument("--wait-s", type=float, default=120.0, help="how long to retry --connect at start, s")
     add_security_arguments(p)
-    return p
+    return finish_parser(p)
 
 
 def _load(args: argparse.Namespace) -> tuple[LiveViewConfig, Keys, WorkspaceConfig]:

@@ -99,6 +99,7 @@ from oralscan.drivers.fr3.robot_interface import (
 )
 from oralscan.drivers.fr3.streamer import JointStreamer
 from oralscan.drivers.protocol import Keys, ProtocolError
+from oralscan.drivers.cli_common import finish_parser, robot_address
 from oralscan.drivers.secure_bus import add_security_arguments, load_security_file, plan_bus
 
 __all__ = ["BusClock", "DriverStats", "FR3Driver", "main"]
@@ -620,7 +621,8 @@ class FR3Driver:
 def _parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="oralscan-fr3-driver",
                                  description="Drive a Franka Research 3 from the OralScan bus (pylibfranka, 1 kHz).")
-    ap.add_argument("--robot-ip", required=True, help="FCI address of the FR3 control box")
+    ap.add_argument("--robot-ip", required=True, type=robot_address,
+                    help="FCI address of the FR3 control box: an IP address or a host name")
     ap.add_argument("--config", default=None, help="driver TOML (default: the shipped driver.toml)")
     ap.add_argument("--namespace", default="oralscan", help="bus namespace (default oralscan)")
     ap.add_argument("--listen", action="append", default=[], metavar="ENDPOINT",
@@ -629,7 +631,7 @@ def _parser() -> argparse.ArgumentParser:
                     help="Zenoh endpoint to connect to; repeatable")
     ap.add_argument("--mode", default="peer", choices=("peer", "client"), help="Zenoh mode")
     add_security_arguments(ap, real_arm=True)
-    return ap
+    return finish_parser(ap)
 
 
 def main(argv: Sequence[str] | None = None) -> int:

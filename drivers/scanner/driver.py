@@ -42,6 +42,7 @@ from oralscan.drivers.secure_bus import add_security_arguments, load_security_fi
 
 from .mcap_reader import RecordingError
 from .source import DepthSource, SourceError, load_source, parse_source_args
+from oralscan.drivers.cli_common import finish_parser
 
 __all__ = ["DriverStats", "ScannerDriver", "main"]
 
@@ -218,7 +219,7 @@ def _parser() -> argparse.ArgumentParser:
     ap.add_argument("--wait-subscriber", type=float, default=0.0, metavar="SECONDS",
                     help="wait up to SECONDS for a depth subscriber before streaming")
     add_security_arguments(ap)
-    return ap
+    return finish_parser(ap)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
