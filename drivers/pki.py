@@ -33,6 +33,7 @@ import sys
 from pathlib import Path
 from typing import Sequence
 
+from oralscan.drivers.cli_common import finish_parser
 from oralscan.drivers.security import ROLES, AccessControlConfig, tls_endpoint
 
 __all__ = ["make_pki", "main", "NODE_ROLES"]
@@ -164,7 +165,7 @@ def _parser() -> argparse.ArgumentParser:
     ap.add_argument("--port", type=int, default=7447, help="router TLS port (default 7447)")
     ap.add_argument("--days", type=int, default=365, help="leaf validity in days (default 365)")
     ap.add_argument("--namespace", default="oralscan", help="bus namespace (default oralscan)")
-    return ap
+    return finish_parser(ap)
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -44,6 +44,7 @@ from typing import Sequence
 import zenoh
 
 from oralscan.drivers import bus
+from oralscan.drivers.cli_common import finish_parser
 from oralscan.drivers.config import ConfigError, load_toml, param
 from oralscan.drivers.sd_notify import Notifier
 from oralscan.drivers.security import (ROLES, RouterSecurity, load_access_control,
@@ -95,7 +96,7 @@ def _parser() -> argparse.ArgumentParser:
                     help="endpoint to listen on (repeatable; overrides [router].listen)")
     ap.add_argument("--write-zenohd", type=Path, default=None, metavar="FILE",
                     help="write the same settings as a zenohd JSON5 config to FILE and exit")
-    return ap
+    return finish_parser(ap)
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -58,10 +58,12 @@ def test_plain_strips_literals_and_roles():
 def test_ctl_global_options_before_or_after_the_subcommand():
     from oralscan.runtime.ctl import _parser
     p = _parser()
-    before = p.parse_args(["--namespace", "lab", "--timeout", "1.5", "--connect", "tcp/10.0.0.2:7447", "status"])
-    after = p.parse_args(["status", "--namespace", "lab", "--timeout", "1.5", "--connect", "tcp/10.0.0.2:7447"])
+    before = p.parse_args(["--namespace", "lab", "--timeout", "1.5", "--connect", "tcp/10.0.0.2:7447",
+                           "--security", "op.toml", "status"])
+    after = p.parse_args(["status", "--namespace", "lab", "--timeout", "1.5", "--connect", "tcp/10.0.0.2:7447",
+                          "--security", "op.toml"])
     assert vars(before) == vars(after) == {"command": "status", "namespace": "lab", "timeout": 1.5,
-                                           "connect": ["tcp/10.0.0.2:7447"]}
+                                           "connect": ["tcp/10.0.0.2:7447"], "security": Path("op.toml")}
     plain_status = p.parse_args(["status"])
     assert (plain_status.namespace, plain_status.timeout, plain_status.connect) == ("oralscan", 3.0, None)
     mixed = p.parse_args(["--namespace", "a", "estop", "--reason", "test", "--namespace", "b"])
