@@ -12,7 +12,8 @@ objects the live perception worker drives:
 
 * every recorded ``joint_states`` message is pushed into a :class:`JointStateHistory` when its
   log (receive) time comes, so at a decision the history holds exactly what the live worker held
-  (the worker takes its decision time first and pushes only states received by then);
+  (the worker takes its decision time first and pushes only states received by then), and one
+  stamped outside ``safety.staleness.stamp_*_s`` of its log time is skipped, as the worker skips it;
 * at each recorded ``policy_step`` — logged at its decision time — the :class:`DecisionGate` is
   asked with that time, then :meth:`ScanSession.step` runs on the recorded depth frame the step
   names (its header stamp) with the newest camera info received by then;
@@ -48,7 +49,7 @@ from oralscan.runtime.policy import OnnxPolicy, PolicyError
 from oralscan.runtime.pose_history import JointStateHistory, StampError
 from oralscan.runtime.recorder import RecordingError, read_messages
 from oralscan.runtime.runtime_config import RuntimeConfig, pose_matrix_from_config
-from oralscan.runtime.safety import Supervisor, WorkspaceFrame
+from oralscan.runtime.safety import Supervisor, WorkspaceFrame, stamp_violation
 from oralscan.runtime.service import JOINT_RING_CAPACITY
 from oralscan.runtime.session import DecisionGate, ScanSession
 
@@ -204,13 +205,9 @@ def replay(path: str | Path, policy: str | Path | None = None, atol: float = 1e-
     for m in _messages(path):
         kind = kind_of(m.topic)
         if kind == "joint" and history is not None:
-            try:
-                stamp, q, dq = protocol.joint_state_arrays(m.msg)
-                history.push(stamp, q, dq)
-            except (ProtocolError, ValueError):
-                pass  # the live worker rejected (counted) it too
+            _push_joint(history, m.msg, m.log_time_ns, scan.cfg)
         elif kind == "joint":
-            early.append(m.msg)  # before the first scan: only what the live joint ring kept
+            early.append(m)  # before the first scan: only what the live joint ring kept
         elif kind == "depth":
             frames[protocol.stamp_ns(m.msg)] = (m.log_time_ns, m.msg)
             if len(frames) > 400:
@@ -225,11 +222,8 @@ def replay(path: str | Path, policy: str | Path | None = None, atol: float = 1e-
             scan = _Scan(params, override, history)
             if history is None:
                 history = scan.history
-                for msg in early:
-                    try:
-                        history.push(*protocol.joint_state_arrays(msg))
-                    except (ProtocolError, ValueError):
-                        pass
+                for e in early:
+                    _push_joint(history, e.msg, e.log_time_ns, scan.cfg)
                 early.clear()
             report.scans += 1
         elif kind == "step":
@@ -239,6 +233,17 @@ def replay(path: str | Path, policy: str | Path | None = None, atol: float = 1e-
         raise ReplayError(f"{path}: no scan-start record ({suffixes['start']}); was it recorded by "
                           "oralscan-runtime?")
     return report
+
+
+def _push_joint(history: JointStateHistory, msg: Any, log_time_ns: int, cfg: RuntimeConfig) -> None:
+    """Push a recorded joint state as the live worker did: one that does not decode, or stamped
+    outside ``safety.staleness.stamp_*_s`` of its receipt (``log_time_ns``), is skipped."""
+    try:
+        stamp, q, dq = protocol.joint_state_arrays(msg)
+        if stamp_violation(stamp, log_time_ns, cfg.safety.staleness) is None:
+            history.push(stamp, q, dq)
+    except (ProtocolError, ValueError):
+        pass  # the live worker rejected (counted) it too
 
 
 def _replay_step(scan: _Scan | None, m: Any, frames: dict, info: Any, cmp: _Comparer,

@@ -62,7 +62,7 @@ from oralscan.runtime.workspace import WorkspaceConfig
 __all__ = [
     "JointSafetyConfig", "TcpSafetyConfig", "WorkspaceSafetyConfig", "StalenessConfig",
     "ActionSafetyConfig", "BrakeConfig", "SafetyConfig", "DEFAULT_CONFIG_PATH",
-    "load_safety_config", "check_consistency",
+    "load_safety_config", "check_consistency", "stamp_violation",
     "Reaction", "Rule", "SafetyEvent", "ActionVerdict", "TargetVerdict", "WorkspaceFrame",
     "JointCommand", "ProposedCommand", "TickInputs", "TickDecision", "SafetyStatus",
     "ResetRefused", "Supervisor", "envelope_violations",
@@ -162,6 +162,15 @@ class StalenessConfig:
     required_drivers: tuple[str, ...] = param(
         ("fr3_driver", "scanner_driver"),
         doc="node names whose liveliness token <ns>/alive/<node> must be alive")
+    stamp_future_s: float = param(
+        0.5, lo=0.0, hi=60.0, unit="s",
+        doc="a joint state or depth frame stamped more than this after it was received is "
+            "malformed: rejected and counted (one stamp ahead of the host clock would otherwise "
+            "rank above every truthful sample after it and starve the loop)")
+    stamp_past_s: float = param(
+        5.0, lo=0.01, hi=86400.0, unit="s",
+        doc="a joint state or depth frame stamped more than this before it was received is "
+            "malformed: rejected and counted (freshness itself is judged by receive time)")
 
     def __post_init__(self) -> None:
         if self.joint_state_fault_s <= self.joint_state_hold_s:
@@ -214,6 +223,22 @@ class SafetyConfig:
     staleness: StalenessConfig = param(default_factory=StalenessConfig, doc="input freshness")
     action: ActionSafetyConfig = param(default_factory=ActionSafetyConfig, doc="policy output")
     brake: BrakeConfig = param(default_factory=BrakeConfig, doc="stopper deceleration")
+
+
+def stamp_violation(stamp_ns: int, recv_ns: int, cfg: StalenessConfig) -> str | None:
+    """Why an input's stamp is outside the tolerance of the host clock, or None if it is inside.
+
+    Args:
+        stamp_ns: the sample's header stamp (int ns, host clock).
+        recv_ns: when it was received (int ns, ``time.time_ns()``).
+        cfg: ``stamp_future_s`` / ``stamp_past_s`` bound ``stamp_ns - recv_ns``.
+    """
+    lead_s = (int(stamp_ns) - int(recv_ns)) * 1e-9
+    if lead_s > cfg.stamp_future_s:
+        return f"stamped {lead_s:.3f} s after it was received (> stamp_future_s = {cfg.stamp_future_s} s)"
+    if -lead_s > cfg.stamp_past_s:
+        return f"stamped {-lead_s:.3f} s before it was received (> stamp_past_s = {cfg.stamp_past_s} s)"
+    return None
 
 
 def load_safety_config(path: str | Path = DEFAULT_CONFIG_PATH, section: str = "safety") -> SafetyConfig:

@@ -22,7 +22,11 @@ Threads and who owns what:
 * **Zenoh callbacks** — only hand raw samples to latest-value slots and rings.
 
 Clock: every stamp on the bus and in the recording is ``time.time_ns()`` (one host clock; the
-drivers stamp in it too). Ticks are scheduled on the monotonic clock.
+drivers stamp in it too). Ticks are scheduled on the monotonic clock. A joint state or depth
+frame stamped more than ``safety.staleness.stamp_future_s`` after its receipt (or
+``stamp_past_s`` before it) is malformed input: rejected, counted (``messages_rejected``,
+``stamps_rejected`` in the summary), never used, so one sample stamped ahead cannot outrank
+every truthful one after it.
 """
 
 from __future__ import annotations
@@ -54,7 +58,8 @@ from oralscan.runtime.recorder import Recorder, RecordingError
 from oralscan.runtime.registration import PoseCorrector
 from oralscan.runtime.runtime_config import RuntimeConfig, pose_matrix_from_config
 from oralscan.runtime.safety import (ProposedCommand, Reaction, ResetRefused, Rule, SafetyEvent,
-                                     Supervisor, TcpSafetyConfig, TickInputs, WorkspaceFrame)
+                                     Supervisor, TcpSafetyConfig, TickInputs, WorkspaceFrame,
+                                     stamp_violation)
 from oralscan.runtime.session import DecisionGate, ScanSession
 from oralscan.runtime.state_machine import IllegalTransition, ScanState
 from oralscan.runtime.ticker import SampleWindow, Ticker, percentile_summary, set_realtime_priority
@@ -305,6 +310,9 @@ class RuntimeService:
         self._status_every = max(1, int(round(cfg.control.rate_hz / cfg.recording.status_rate_hz)))
         self._commands_sent = 0
         self._rejected = 0
+        # joint states / depth frames refused for a stamp outside safety.staleness.stamp_*_s of
+        # their receipt (also in _rejected); counted by the control loop, skipped by the worker
+        self._stamps_rejected = {"joint_states": 0, "depth": 0}
         self._pending_latency: dict[int, int] = {}    # target seq -> depth frame receive time (ns)
         self._latency_s = SampleWindow(100_000)       # frame-to-command, s; allocated up front
         self._target_seq = 0
@@ -580,13 +588,19 @@ class RuntimeService:
 
     # ------------------------------------------------------------------ control tick (loop thread)
     def _drain_inputs(self) -> None:
-        # Newest joint state that decodes and moves time forward: a malformed sample never
-        # masks the valid ones around it, and a re-sent (frozen) state is not fresh news.
+        # Newest joint state that decodes, is stamped near its receipt and moves time forward:
+        # a malformed sample never masks the valid ones around it, a re-sent (frozen) state is
+        # not fresh news, and one stamped ahead of the clock cannot outrank every later state.
+        staleness = self.cfg.safety.staleness
         for rec in reversed(self._joint_tick_ring.drain()):
             try:
                 stamp, q, dq = protocol.joint_state_arrays(rec.decode())
             except ProtocolError:
                 self._rejected += 1
+                continue
+            if stamp_violation(stamp, rec.recv_ns, staleness) is not None:
+                self._rejected += 1
+                self._stamps_rejected["joint_states"] += 1
                 continue
             if self._joint_stamp is None or stamp > self._joint_stamp:
                 self._q_meas, self._dq_meas, self._joint_recv_ns = q, dq, rec.recv_ns
@@ -596,8 +610,12 @@ class RuntimeService:
         if got is not None:
             self._seen["depth"], rec = got
             try:
-                rec.decode()  # only a decodable frame counts as fresh depth
-                self._depth_valid_recv_ns = rec.recv_ns
+                # only a decodable frame stamped near its receipt counts as fresh depth
+                if stamp_violation(protocol.stamp_ns(rec.decode()), rec.recv_ns, staleness) is None:
+                    self._depth_valid_recv_ns = rec.recv_ns
+                else:
+                    self._rejected += 1
+                    self._stamps_rejected["depth"] += 1
             except ProtocolError:
                 self._rejected += 1
         got = self._estop_latest.get_newer(self._seen["estop"])
@@ -831,10 +849,13 @@ class RuntimeService:
         """
         pending = self._joint_pending
         pending.extend(self._joint_ring.drain())
+        staleness = self.cfg.safety.staleness
         while pending and pending[0].recv_ns <= until_ns:
             rec = pending.popleft()
             try:
                 stamp, q, dq = protocol.joint_state_arrays(rec.decode())
+                if stamp_violation(stamp, rec.recv_ns, staleness) is not None:
+                    continue  # counted by the control loop; it would poison the stamp order
                 self.history.push(stamp, q, dq)
             except (ProtocolError, ValueError):
                 self._rejected += 1
@@ -874,6 +895,8 @@ class RuntimeService:
         except ProtocolError:
             self._rejected += 1
             return
+        if stamp_violation(stamp, rec.recv_ns, self.cfg.safety.staleness) is not None:
+            return  # counted by the control loop (_drain_inputs)
         # wait briefly for the joint state that brackets the frame's capture stamp — plus the
         # pose corrector's stamp-offset estimate when frames are stamped early (δ̂ > 0): the
         # session looks the seed up at stamp + δ̂, and falls back to the stamp if that is not in
@@ -1141,6 +1164,7 @@ class RuntimeService:
                         "invalid_actions": self.session.invalid_actions}
         s.latency = {"frame_to_command": percentile_summary(self._latency_s)}
         s.counters = {"commands_sent": self._commands_sent, "messages_rejected": self._rejected,
+                      "stamps_rejected": dict(self._stamps_rejected),
                       "joint_states": self._joint_latest.seq, "depth_frames": self._depth_latest.seq,
                       "record_ring_dropped": self._record_ring.dropped,
                       "late_records": self._late_records}

@@ -22,7 +22,8 @@ from oralscan.drivers.fr3.otg import JointFollower
 from oralscan.runtime.kinematics import Kinematics
 from oralscan.runtime.safety import (
     DEFAULT_CONFIG_PATH, JointCommand, ProposedCommand, Reaction, ResetRefused, Rule, SafetyConfig, Supervisor,
-    TickDecision, TickInputs, WorkspaceFrame, check_consistency, load_safety_config)
+    StalenessConfig, TickDecision, TickInputs, WorkspaceFrame, check_consistency, load_safety_config,
+    stamp_violation)
 from oralscan.runtime.state_machine import IllegalTransition, ScanState, ScanStateMachine
 from oralscan.runtime.workspace import WorkspaceConfig
 
@@ -181,6 +182,20 @@ def test_shipped_config_matches_defaults_and_is_validated(tmp_path):
     bad.write_text("[safety.joint]\nposition_margn = 0.1\n")
     with pytest.raises(ConfigError, match="position_margn"):
         load_safety_config(bad)
+
+
+def test_stamps_outside_the_tolerance_of_their_receipt_are_named():
+    cfg = StalenessConfig(stamp_future_s=0.5, stamp_past_s=5.0)
+    recv = 1_800_000_000 * 10**9
+    assert stamp_violation(recv, recv, cfg) is None
+    assert stamp_violation(recv + 400_000_000, recv, cfg) is None        # 0.4 s ahead: inside
+    assert stamp_violation(recv - 4_900_000_000, recv, cfg) is None      # 4.9 s behind: inside
+    ahead = stamp_violation(recv + 3600 * 10**9, recv, cfg)
+    assert ahead is not None and "3600.000 s after" in ahead and "stamp_future_s" in ahead
+    behind = stamp_violation(0, recv, cfg)
+    assert behind is not None and "before" in behind and "stamp_past_s" in behind
+    with pytest.raises(ConfigError, match="stamp_past_s"):
+        from_dict(SafetyConfig, {"staleness": {"stamp_past_s": 0.0}})
 
 
 def test_consistency_with_the_control_loop_settings():

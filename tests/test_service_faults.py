@@ -323,6 +323,39 @@ def test_stale_joint_state_holds_then_faults(rig):
     rig.to_idle()
 
 
+def test_one_state_stamped_an_hour_ahead_is_rejected_and_latches_nothing(rig):
+    """A joint state stamped host time + 1 h (and one stamped at the epoch) on joint_states: both
+    are refused as malformed and counted; the twin's real states keep being used (no
+    joint_state_lost fault), and a fault latched afterwards (an e-stop) resets at once."""
+    rig.to_idle()
+    mark = rig.mark()
+    svc = rig.service
+    before = dict(svc._stamps_rejected)
+    rejected = svc._rejected
+    q = np.array(svc._q_meas)
+    liar = bus.Publisher(rig.client, KEYS.joint_states, protocol.JOINT_STATE)
+    try:
+        liar.put(protocol.joint_state(time.time_ns() + 3600 * 10**9, q, np.zeros(7)))
+        liar.put(protocol.joint_state(1, q, np.zeros(7)))
+    finally:
+        liar.close()
+    wait_for(lambda: svc._stamps_rejected["joint_states"] >= before["joint_states"] + 1, 5.0,
+             "the out-of-tolerance stamps counted")
+    used = svc._joint_stamp
+    time.sleep(1.0)                                   # twice joint_state_fault_s of twin.toml
+    assert svc._rejected > rejected
+    assert used < svc._joint_stamp < time.time_ns() + 10**9  # real states still taken, the liar never
+    # (a loaded host may pause the twin into a short joint_state_stale HOLD; never a fault)
+    assert "joint_state_lost" not in _rules(rig.events_since(mark))
+    assert rig.status() == {"state": "idle", "latched": False, "text": ""}
+    rig.estop(True)
+    wait_for(lambda: rig.status()["latched"], 5.0, "e-stop latched")
+    rig.estop(False)
+    wait_for(lambda: rig.query(KEYS.reset) and time.sleep(0.2) is None and not rig.status()["latched"], 10.0,
+             "reset accepted")
+    assert "joint_state_lost" not in _rules(rig.events_since(mark))
+
+
 def test_lost_driver_liveliness_faults(rig):
     rig.to_idle()
     mark = rig.mark()
