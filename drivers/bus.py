@@ -35,12 +35,25 @@ from .protocol import Keys, ProtocolError
 __all__ = [
     "endpoint", "open_session", "wait_for_peers", "encoding_for", "Publisher", "Received",
     "subscribe", "LatestSlot", "RingBuffer", "declare_alive", "LivelinessWatcher", "request",
-    "reply", "SecuritySource", "source_text",
+    "reply", "SecuritySource", "source_text", "BusError",
 ]
 
 T = TypeVar("T")
 
 _ENDPOINT_RE = re.compile(r"^(tcp|udp|tls|quic|unixsock-stream)/\S+$")
+_ZENOH_SOURCE_RE = re.compile(r"\s+at /\S+\.rs:\d+\.?")
+
+
+class BusError(zenoh.ZError):
+    """A Zenoh session could not be opened (nothing listens at a ``connect`` endpoint, a
+    ``listen`` port is taken, ...): one line naming the endpoints and Zenoh's reason. A
+    ``zenoh.ZError``, so code that catches Zenoh's own error still catches it."""
+
+
+def _zenoh_reason(exc: Exception) -> str:
+    """Zenoh's error text on one line, without its Rust source locations."""
+    text = _ZENOH_SOURCE_RE.sub("", " ".join(str(exc).split()))
+    return text.strip(" .[]") or type(exc).__name__
 _MODES = ("peer", "client", "router")
 
 
@@ -78,6 +91,11 @@ def open_session(listen: Iterable[str] = (), connect: Iterable[str] = (), mode: 
             ``{"transport/auth/usrpwd/user": "runtime"}``; applied last.
         security: TLS / user-password / ACL entries (``NodeSecurity`` for a node,
             ``RouterSecurity`` for the router; see ``docs/security.md``), applied before ``extra``.
+
+    Raises:
+        ValueError: an endpoint that is not ``<proto>/<address>``, or an unknown mode.
+        BusError: Zenoh refused the configuration or could not open the session (in client
+            mode: nothing listens at any ``connect`` endpoint; a ``listen`` port is taken).
     """
     listen, connect = tuple(listen), tuple(connect)
     if mode not in _MODES:
@@ -96,9 +114,13 @@ def open_session(listen: Iterable[str] = (), connect: Iterable[str] = (), mode: 
     if security is not None:
         entries.update(security.config_entries())
     entries.update(extra or {})
-    for key, value in entries.items():
-        config.insert_json5(key, json.dumps(value))
-    return zenoh.open(config)
+    try:
+        for key, value in entries.items():
+            config.insert_json5(key, json.dumps(value))
+        return zenoh.open(config)
+    except zenoh.ZError as exc:
+        where = ", ".join([f"listen {list(listen)}"] * bool(listen) + [f"connect {list(connect)}"] * bool(connect))
+        raise BusError(f"cannot open the Zenoh session ({where or 'no endpoints'}): {_zenoh_reason(exc)}") from None
 
 
 def wait_for_peers(session: zenoh.Session, count: int = 1, timeout_s: float = 5.0) -> bool:

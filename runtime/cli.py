@@ -11,7 +11,9 @@ recording, ``runtime_summary.json`` (timing, counters, faults) and, in twin mode
 
 Exit status: 0 when the scan ended (success, horizon, far or stopped) or the service was stopped,
 1 when it ended in a fault (or the drivers never came up), 2 on bad configuration, policy or
-calibration files (the message names the file).
+calibration files (the message names the file) or a bus that cannot be opened (a ``--listen``
+port already taken: one line naming the endpoint; the twin child is stopped). The twin child
+ends with the runtime however the runtime ends, SIGKILL included (``--parent-pid``).
 
 Real-time: with ``[control] realtime_priority = N`` every thread of the runtime runs under
 SCHED_FIFO — the event loop, the tick's timer thread and Zenoh's threads at N, the perception worker
@@ -44,7 +46,7 @@ from oralscan.runtime.handeye_file import CalibrationError, load_checked_calibra
 from oralscan.runtime.kinematics import Kinematics
 from oralscan.runtime.policy import OnnxPolicy, PolicyError
 from oralscan.runtime.runtime_config import CONFIG_DIR, RuntimeConfig, default_policy_path, load_runtime_config
-from oralscan.runtime.sd_notify import Notifier
+from oralscan.drivers.sd_notify import Notifier
 from oralscan.runtime.service import RuntimeService, RunSummary
 from oralscan.runtime.state_machine import ScanState
 from oralscan.runtime.ticker import set_realtime_priority
@@ -111,7 +113,7 @@ def _run_dir(cfg: RuntimeConfig, override: Path | None) -> Path:
 
 def _start_twin(args: argparse.Namespace, cfg: RuntimeConfig, endpoint: str, run_dir: Path) -> subprocess.Popen:
     """The twin node as a child process, connected to the runtime's private endpoint."""
-    cmd = [sys.executable, "-m", "oralscan.sim_twin.node", "--connect", endpoint,
+    cmd = [sys.executable, "-m", "oralscan.sim_twin.node", "--connect", endpoint, "--parent-pid", str(os.getpid()),
            "--namespace", cfg.bus.namespace, "--jaw", args.jaw, "--arch", args.arch,
            "--run-dir", str(run_dir), "--centre", *(str(c) for c in cfg.workspace.centre),
            "--realtime-priority", str(cfg.control.realtime_priority)]
@@ -172,7 +174,12 @@ async def _serve(args: argparse.Namespace, cfg: RuntimeConfig, policy: OnnxPolic
     # Zenoh's threads inherit the policy of the thread that opens the session
     sched = os.sched_getscheduler(0), os.sched_getparam(0)
     priority_error = set_realtime_priority(cfg.control.realtime_priority)
-    session = bus.open_session(listen=listen, connect=connect, mode=cfg.bus.mode)
+    try:
+        session = bus.open_session(listen=listen, connect=connect, mode=cfg.bus.mode)
+    except bus.BusError:
+        if twin is not None:
+            _stop_twin(twin)
+        raise
     notifier = Notifier()
     service = RuntimeService(cfg, session, policy, kin, run_dir, policy_path=policy.path)
     loop = asyncio.get_running_loop()
@@ -244,19 +251,24 @@ def _finish_twin(twin: subprocess.Popen, run_dir: Path, wait_for_metrics: bool,
     while wait_for_metrics and time.monotonic() < deadline and twin.poll() is None \
             and not metrics_path.exists():
         time.sleep(0.1)
-    if twin.poll() is None:
-        twin.send_signal(signal.SIGTERM)
-        try:
-            twin.wait(timeout=15.0)
-        except subprocess.TimeoutExpired:
-            twin.kill()
-            twin.wait()
+    _stop_twin(twin)
     if metrics_path.exists():
         try:
             return json.loads(metrics_path.read_text())
         except json.JSONDecodeError:
             return None
     return None
+
+
+def _stop_twin(twin: subprocess.Popen, timeout_s: float = 15.0) -> None:
+    """SIGTERM the twin child, SIGKILL after ``timeout_s``, and reap it."""
+    if twin.poll() is None:
+        twin.send_signal(signal.SIGTERM)
+        try:
+            twin.wait(timeout=timeout_s)
+        except subprocess.TimeoutExpired:
+            twin.kill()
+            twin.wait()
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -272,6 +284,9 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     try:
         return asyncio.run(_serve(args, cfg, policy, kin, run_dir))
+    except bus.BusError as exc:  # e.g. the --listen port is taken
+        print(f"oralscan-runtime: {exc}", file=sys.stderr)
+        return 2
     except (TimeoutError, ValueError) as exc:
         print(f"oralscan-runtime: {exc}", file=sys.stderr)
         return 1

@@ -10,8 +10,9 @@ Examples::
     oralscan-ctl recover          # ask the FR3 driver for automatic error recovery
 
 Every query answers with a ``RuntimeStatus`` (or ``ArmStatus`` for ``recover``) that is printed as
-JSON. Exit status: 0 on a reply, 2 when no runtime answered within the timeout or the reply was an
-error.
+JSON. Exit status: 0 on a reply, 2 when no runtime answered within the timeout, the reply was an
+error, or the bus could not be reached (nothing listens at the endpoint, or it is malformed): one
+line on stderr that names the endpoint, never a traceback.
 """
 
 from __future__ import annotations
@@ -73,7 +74,12 @@ def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     keys = Keys(args.namespace)
     connect = args.connect or [bus.endpoint(7447)]
-    with bus.open_session(connect=connect, mode="client") as session:
+    try:
+        session = bus.open_session(connect=connect, mode="client")
+    except (bus.BusError, ValueError) as exc:  # nothing listens there, or a malformed endpoint
+        print(f"oralscan-ctl: cannot reach the runtime at {', '.join(connect)}: {exc}", file=sys.stderr)
+        return 2
+    with session:
         if args.command == "estop":
             pub = bus.Publisher(session, keys.estop, protocol.ESTOP)
             pub.put(protocol.make(protocol.ESTOP, header=protocol.header(time.time_ns(), "world"),

@@ -1062,7 +1062,7 @@ class RuntimeService:
 
         Args:
             once: start a scan at once (with ``start`` parameters) and return when it is over.
-            notifier: an :class:`~oralscan.runtime.sd_notify.Notifier` for readiness/watchdog.
+            notifier: an :class:`~oralscan.drivers.sd_notify.Notifier` for readiness/watchdog.
         """
         self._loop = asyncio.get_running_loop()
         self._switch_interval = sys.getswitchinterval()

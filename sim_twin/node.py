@@ -29,13 +29,17 @@ payload ``pause_depth`` / ``resume_depth`` (the scanner keeps its liveliness but
 or ``scanner_off`` / ``scanner_on`` (the scanner driver stops and drops its liveliness token, or
 starts again) answers with a ``std_msgs/String`` naming what it did. ``--realtime-priority N``
 runs the arm's 1 kHz driver thread under SCHED_FIFO, so the simulated robot keeps its rate on a
-busy host.
+busy host. ``--parent-pid PID`` (what ``oralscan-runtime --robot twin`` passes) ends the twin when
+that process ends, SIGKILL included (:func:`die_with_parent`): no orphaned twin keeps following a
+commander or joins the next runtime on the same port.
 """
 
 from __future__ import annotations
 
 import argparse
+import ctypes
 import json
+import os
 import signal
 import sys
 import threading
@@ -61,7 +65,8 @@ from oralscan.sim_twin.mujoco_robot import MujocoRobot
 from oralscan.sim_twin.scanner import SimScanner, SimScannerConfig, depth_to_points
 from oralscan.sim_twin.world import World
 
-__all__ = ["SimClock", "TwinArm", "TwinDepthSource", "Evaluator", "resolve_jaw", "inject_key", "main"]
+__all__ = ["SimClock", "TwinArm", "TwinDepthSource", "Evaluator", "resolve_jaw", "inject_key",
+           "die_with_parent", "trim_heap", "main"]
 
 # The runtime's RuntimeStatus states that mean "the scan is over".
 _STATE_DONE, _STATE_FAULT, _STATE_RETRACT, _STATE_SCANNING = 3, 4, 5, 2
@@ -88,6 +93,49 @@ def resolve_jaw(spec: str, arch: str = "lower") -> JawModel:
     if not 0 <= n < len(seeds):
         raise ValueError(f"jaw {spec!r}: index {n} outside the {kind} split (0..{len(seeds) - 1})")
     return generate_jaw(int(seeds[n]), arch)
+
+
+_PR_SET_PDEATHSIG = 1  # <linux/prctl.h>
+HEAP_TRIM_PERIOD_S = 10.0
+"""How often the twin's main loop hands freed heap memory back to the OS (:func:`trim_heap`)."""
+
+
+def trim_heap() -> bool:
+    """Return the free memory at the top and inside glibc's malloc arenas to the OS
+    (``malloc_trim(0)``); False where the C library has no ``malloc_trim`` (not glibc).
+
+    Why: the twin's threads (the 1 kHz arm, the renderer, the evaluator, Zenoh's) allocate and
+    free depth frames, point arrays and payloads of varying sizes in their own arenas; glibc keeps
+    what they free, and the twin's RSS rose in 5–35 MB steps, by ~100–375 MB/h in a soak (while
+    the memory Python code held stayed flat, tracemalloc). One trim gave back 40–55 MB.
+    """
+    libc = ctypes.CDLL(None)
+    trim = getattr(libc, "malloc_trim", None)
+    if trim is None:
+        return False
+    trim(0)
+    return True
+
+
+def die_with_parent(parent_pid: int) -> bool:
+    """Ask Linux to send this process SIGTERM when its parent dies (``prctl(PR_SET_PDEATHSIG)``,
+    which also fires on the parent's SIGKILL), then check the parent is still ``parent_pid``:
+    a parent that died before the request leaves this process already adopted by another.
+
+    The signal follows the parent *thread* that started this process: the runtime starts the
+    twin from its main thread, which lives as long as the runtime.
+
+    Returns:
+        False when the parent is already gone (the caller should exit); True otherwise.
+
+    Raises:
+        OSError: prctl failed (not Linux, or refused), with the errno's message.
+    """
+    libc = ctypes.CDLL(None, use_errno=True)
+    if libc.prctl(_PR_SET_PDEATHSIG, int(signal.SIGTERM), 0, 0, 0) != 0:
+        err = ctypes.get_errno()
+        raise OSError(err, f"prctl(PR_SET_PDEATHSIG): {os.strerror(err)}")
+    return os.getppid() == int(parent_pid)
 
 
 def inject_key(namespace: str) -> str:
@@ -420,11 +468,16 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0, help="scanner noise seed")
     p.add_argument("--realtime-priority", type=int, default=0, metavar="N",
                    help="SCHED_FIFO priority of the arm's 1 kHz driver thread (0: normal scheduling)")
+    p.add_argument("--parent-pid", type=int, default=None, metavar="PID",
+                   help="exit when this process (the parent) ends, SIGKILL included (Linux)")
     return p
 
 
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
+    if args.parent_pid is not None and not die_with_parent(args.parent_pid):
+        print(f"oralscan-twin: the parent process {args.parent_pid} is gone; not starting", file=sys.stderr)
+        return 1
     try:
         jaw = resolve_jaw(args.jaw, args.arch)
     except (ValueError, OSError) as exc:
@@ -462,8 +515,12 @@ def main(argv: list[str] | None = None) -> int:
         scan_switch.on()
         eval_thread = threading.Thread(target=evaluator.run, args=(stop,), name="evaluator", daemon=True)
         eval_thread.start()
+        next_trim = time.monotonic() + HEAP_TRIM_PERIOD_S
         try:
             while not stop.wait(0.01):
+                if time.monotonic() >= next_trim:
+                    trim_heap()
+                    next_trim = time.monotonic() + HEAP_TRIM_PERIOD_S
                 for query in requests.drain():
                     try:
                         _serve_inject(query, scan_switch, source, inject_key(args.namespace))

@@ -57,6 +57,11 @@ ends :meth:`FR3Driver.run`.
 
 On :meth:`FR3Driver.stop` a running motion brakes to rest (at most ``brake_timeout``) and ends
 with ``motion_finished``.
+
+systemd (``oralscan-fr3-driver.service``, ``Type=notify``): ``oralscan-fr3-driver`` sends
+``READY=1`` once the control loop runs and its liveliness token is declared, and ``WATCHDOG=1``
+with every ``ArmStatus`` (~10 Hz, while streaming and while a fault is latched), so a control
+loop that hangs is killed and restarted after ``WatchdogSec``; outside systemd nothing is sent.
 """
 
 from __future__ import annotations
@@ -84,6 +89,7 @@ from oralscan.drivers.fr3.robot_interface import (
 )
 from oralscan.drivers.fr3.streamer import JointStreamer
 from oralscan.drivers.protocol import Keys, ProtocolError
+from oralscan.drivers.sd_notify import Notifier
 
 __all__ = ["BusClock", "DriverStats", "FR3Driver", "main"]
 
@@ -186,6 +192,7 @@ class FR3Driver:
         self._ticks = 0
         self._state_pub: bus.Publisher | None = None
         self._status_pub: bus.Publisher | None = None
+        self.notifier: Notifier | None = None  # systemd READY / WATCHDOG (set by main)
 
     # -- public ---------------------------------------------------------------------------
     @property
@@ -276,6 +283,8 @@ class FR3Driver:
             self._begin_motion("start")
             handles.append(bus.declare_alive(session, keys, cfg.node))
             self._ready.set()
+            if self.notifier is not None:
+                self.notifier.ready("streaming" if self._control is not None else f"fault: {self._fault_text}")
             while not self._stop.is_set():
                 if self._control is not None:
                     self._control_cycle()
@@ -398,6 +407,10 @@ class FR3Driver:
             self._publish_status()
 
     def _publish_status(self) -> None:
+        # the loop is alive (streaming, or faulted and reporting): systemd's watchdog is fed at
+        # the ArmStatus rate, ~10 Hz, so a hung control loop is restarted after WatchdogSec
+        if self.notifier is not None:
+            self.notifier.watchdog()
         try:
             self._status_pub.put(self.status_message())
             self._stats.status_published += 1
@@ -561,8 +574,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     except (ConfigError, ProtocolError, ImportError, RobotError, ValueError) as exc:
         print(f"oralscan-fr3-driver: error: {exc}", file=sys.stderr)
         return 2
+    notifier = Notifier()
     with bus.open_session(listen=args.listen, connect=args.connect, mode=args.mode) as session:
         driver = FR3Driver(session, robot, config, keys)
+        driver.notifier = notifier
         previous = {sig: signal.signal(sig, lambda *_: driver.request_stop())
                     for sig in (signal.SIGINT, signal.SIGTERM)}
         try:
@@ -571,8 +586,10 @@ def main(argv: Sequence[str] | None = None) -> int:
             print(f"oralscan-fr3-driver: error: {exc}", file=sys.stderr)
             return 2
         finally:
+            notifier.stopping()
             for sig, handler in previous.items():
                 signal.signal(sig, handler)
+    notifier.close()
     _log.info("stopped: %s", stats)
     return 0
 
