@@ -9,9 +9,12 @@ allowed, as the FR3 driver unit runs); the runtime (``oralscan-runtime --robot f
 mode, a client of the router; control tick at SCHED_FIFO 20). This script starts a scan with the
 ``scan/start`` query, waits for it to end (done → retract → idle), resets after a fault
 (``reset`` query) and starts the next, until the time is up; then SIGTERM. A fault whose reset
-stays refused for ``STUCK_S`` (the scanner left in contact with the jaw: the runtime rightly
-refuses to move while contact persists, and an operator would free it by hand) restarts the twin
-at its ready pose; the restarts are counted, and the twin's RSS slope covers its last process.
+stays refused for ``UNSTICK_S`` (the scanner left in contact with the jaw: the runtime rightly
+refuses to move while contact persists, and an operator would guide it off by hand) asks the
+twin to ``mute_contacts`` for a few seconds, so the next reset is accepted and the runtime
+retracts; those are counted (``contact_releases``), and one twin process lives the whole run.
+Only if the fault still stays for ``STUCK_S`` is the twin restarted at its ready pose (counted;
+the twin's RSS slope then spans its processes, see :func:`_verdict`).
 
 Every ``--every`` seconds it prints one line: scans finished, faults (by rule), RSS and CPU of
 the runtime and the twin, the jitter of the runtime's ``joint_command`` stream as it arrives on the
@@ -46,12 +49,14 @@ import numpy as np
 from oralscan.drivers import bus, protocol
 from oralscan.drivers.protocol import Keys, ProtocolError
 from oralscan.runtime.runtime_config import CONFIG_DIR
+from oralscan.sim_twin.node import inject_key
 
 STATES = {0: "idle", 1: "approach", 2: "scanning", 3: "done", 4: "fault", 5: "retract"}
 NS = "oralscan"
 PERIOD_S = 0.01
 GROWTH_LIMIT_MB = 5.0   # per 30 min
-STUCK_S = 30.0          # s in FAULT with every reset refused before the twin is restarted
+UNSTICK_S = 10.0        # s in FAULT with every reset refused before the twin mutes its contacts
+STUCK_S = 60.0          # s in FAULT with every reset refused before the twin is restarted
 PROCESS_WARMUP_S = 120.0  # s of a restarted twin's samples left out of its RSS slope
 
 
@@ -215,6 +220,8 @@ def main() -> int:
     scans = 0      # scans that ended (finished or faulted and reset)
     resets = 0
     twin_restarts = 0
+    contact_releases = 0  # mute_contacts asked of the twin (a stuck contact fault)
+    t_unstick = 0.0
     t_start = time.monotonic()
     t_end = t_start + args.minutes * 60.0
     next_report = t_start + args.every
@@ -236,6 +243,17 @@ def main() -> int:
                 elif time.monotonic() - t_phase > 10.0:
                     phase = "start"          # the start was refused or lost: ask again
             t_fault = (t_fault or time.monotonic()) if state == "fault" else None
+            if t_fault is not None and time.monotonic() - max(t_fault, t_unstick) > UNSTICK_S:
+                # resets refused all along: the scanner stays in contact with the jaw. An operator
+                # would guide it off by hand; the twin stops reporting the contact for a moment,
+                # the next reset is accepted and the runtime retracts
+                t_unstick = time.monotonic()
+                try:
+                    bus.request(hub, inject_key(NS), protocol.STRING,
+                                protocol.make(protocol.STRING, data="mute_contacts"), timeout_s=3.0)
+                    contact_releases += 1
+                except ProtocolError as exc:
+                    print(f"mute_contacts failed: {exc}", file=sys.stderr)
             if t_fault is not None and time.monotonic() - t_fault > STUCK_S:
                 # resets refused all along (the scanner stays in contact with the jaw): the
                 # operator would free it by hand; here a fresh twin starts at the ready pose
@@ -267,7 +285,7 @@ def main() -> int:
                 with obs.lock:
                     faults = dict(obs.faults)
                 s = {"t_s": now - t_start, "state": state, "scans": scans, "resets": resets,
-                     "twin_restarts": twin_restarts, "faults": faults,
+                     "twin_restarts": twin_restarts, "contact_releases": contact_releases, "faults": faults,
                      "rss_mb": rss, "cpu_pct": pct, "jitter_ms": {"p50": j[0], "p99": j[1], "max": j[2]},
                      "overruns": int(st.control_overruns) if st else None,
                      "messages_rejected": int(st.messages_rejected) if st else None,
@@ -291,7 +309,8 @@ def main() -> int:
     verdict = _verdict(samples)
     summaries = sorted(runs.glob("*/runtime_summary.json"))
     control = json.loads(summaries[-1].read_text().replace("NaN", "null")).get("control", {}) if summaries else {}
-    print(f"\nscans finished {scans}, resets {resets}, twin restarts {twin_restarts}, "
+    print(f"\nscans finished {scans}, resets {resets}, contact releases {contact_releases}, "
+          f"twin restarts {twin_restarts}, "
           f"faults by rule {samples[-1]['faults'] if samples else {}}")
     for name, v in verdict.items():
         print(f"{name}: RSS {v['first_mb']:.1f} → {v['last_mb']:.1f} MB, slope {v['slope_mb_per_h']:+.1f} MB/h "
@@ -302,7 +321,8 @@ def main() -> int:
               f"p50/p99/max {lat.get('p50_ms')}/{lat.get('p99_ms')}/{lat.get('max_ms')} ms")
     if args.out is not None:
         args.out.write_text(json.dumps({"samples": samples, "verdict": verdict, "control": control,
-                                        "scans": scans, "resets": resets, "twin_restarts": twin_restarts},
+                                        "scans": scans, "resets": resets, "twin_restarts": twin_restarts,
+                                        "contact_releases": contact_releases},
                                        indent=2))
     return 0
 

@@ -27,7 +27,10 @@ stamps only), so this changes nothing but the recorded publish times.
 Fault injection (tests, demonstrations): the query ``<ns>/twin/inject`` with a ``std_msgs/String``
 payload ``pause_depth`` / ``resume_depth`` (the scanner keeps its liveliness but sends no frames)
 or ``scanner_off`` / ``scanner_on`` (the scanner driver stops and drops its liveliness token, or
-starts again) answers with a ``std_msgs/String`` naming what it did. ``--realtime-priority N``
+starts again) or ``mute_contacts`` (no ``twin/contact`` for :data:`CONTACT_MUTE_S`: what an
+operator who guides a scanner off a tooth by hand acknowledges, so the runtime accepts a reset
+and retracts; the soak uses it instead of restarting the twin) answers with a ``std_msgs/String``
+naming what it did. ``--realtime-priority N``
 runs the arm's 1 kHz driver thread under SCHED_FIFO, so the simulated robot keeps its rate on a
 busy host. ``--parent-pid PID`` (what ``oralscan-runtime --robot twin`` passes) ends the twin when
 that process ends, SIGKILL included (:func:`die_with_parent`): no orphaned twin keeps following a
@@ -46,7 +49,7 @@ import threading
 import time
 from collections import deque
 from pathlib import Path
-from typing import Iterator
+from typing import Callable, Iterator
 
 import numpy as np
 
@@ -96,6 +99,8 @@ def resolve_jaw(spec: str, arch: str = "lower") -> JawModel:
 
 
 _PR_SET_PDEATHSIG = 1  # <linux/prctl.h>
+CONTACT_MUTE_S = 5.0
+"""How long ``mute_contacts`` keeps the twin from publishing contacts (s)."""
 HEAP_TRIM_PERIOD_S = 10.0
 """How often the twin's main loop hands freed heap memory back to the OS (:func:`trim_heap`)."""
 
@@ -435,7 +440,8 @@ class _ScannerSwitch:
             return True
 
 
-def _serve_inject(query, scanner: _ScannerSwitch, source: TwinDepthSource, key: str) -> None:
+def _serve_inject(query, scanner: _ScannerSwitch, source: TwinDepthSource, key: str,
+                  mute_contacts: Callable[[], None]) -> None:
     """Apply one fault-injection request and answer it (main loop thread)."""
     try:
         what = protocol.decode(protocol.STRING, query.payload.to_bytes()).data.strip() \
@@ -446,7 +452,8 @@ def _serve_inject(query, scanner: _ScannerSwitch, source: TwinDepthSource, key: 
     actions = {"pause_depth": lambda: source.paused.set() or "depth paused",
                "resume_depth": lambda: source.paused.clear() or "depth resumed",
                "scanner_off": lambda: "scanner driver stopped" if scanner.off() else "scanner was off",
-               "scanner_on": lambda: "scanner driver started" if scanner.on() else "scanner was on"}
+               "scanner_on": lambda: "scanner driver started" if scanner.on() else "scanner was on",
+               "mute_contacts": lambda: mute_contacts() or f"contacts muted for {CONTACT_MUTE_S} s"}
     if what not in actions:
         query.reply_err(f"twin/inject: unknown request {what!r}; one of {sorted(actions)}".encode())
         return
@@ -516,6 +523,11 @@ def main(argv: list[str] | None = None) -> int:
         eval_thread = threading.Thread(target=evaluator.run, args=(stop,), name="evaluator", daemon=True)
         eval_thread.start()
         next_trim = time.monotonic() + HEAP_TRIM_PERIOD_S
+        muted_until = [0.0]  # monotonic s until which contacts are not published (mute_contacts)
+
+        def mute() -> None:
+            muted_until[0] = time.monotonic() + CONTACT_MUTE_S
+
         try:
             while not stop.wait(0.01):
                 if time.monotonic() >= next_trim:
@@ -523,10 +535,13 @@ def main(argv: list[str] | None = None) -> int:
                     next_trim = time.monotonic() + HEAP_TRIM_PERIOD_S
                 for query in requests.drain():
                     try:
-                        _serve_inject(query, scan_switch, source, inject_key(args.namespace))
+                        _serve_inject(query, scan_switch, source, inject_key(args.namespace), mute)
                     finally:
                         query.drop()
-                for ev in arm.take_contacts():
+                contacts = arm.take_contacts()
+                if time.monotonic() < muted_until[0]:
+                    contacts = []
+                for ev in contacts:
                     T = world.T_world_frame("scanner")
                     contact_pub.put(protocol.make(
                         protocol.CONTACT_EVENT, header=protocol.header(clock.stamp(ev.time_ns), "world"),
