@@ -27,8 +27,8 @@ from mcap.writer import MCAP0_MAGIC
 
 from oralscan.drivers.protocol import Keys
 
-__all__ = ["RecordingError", "RawMessage", "read_raw", "PROFILE", "SCHEMA_ENCODING",
-           "MESSAGE_ENCODING"]
+__all__ = ["RecordingError", "RawMessage", "read_raw", "TrackedFile", "CORRUPT_ERRORS", "PROFILE",
+           "SCHEMA_ENCODING", "MESSAGE_ENCODING"]
 
 _log = logging.getLogger(__name__)
 
@@ -53,7 +53,7 @@ class RawMessage(NamedTuple):
     payload: bytes
 
 
-class _Tracked:
+class TrackedFile:
     """A regular file that remembers how far it has been read (for error offsets) and raises
     EndOfFile on a short read (mcap's own stream only notices a read of zero bytes)."""
 
@@ -69,8 +69,9 @@ class _Tracked:
         return data
 
 
-_CORRUPT = (McapError, ValueError, struct.error, UnicodeDecodeError, zstandard.ZstdError,
-            RuntimeError, OverflowError, KeyError, IndexError, MemoryError)
+CORRUPT_ERRORS = (McapError, ValueError, struct.error, UnicodeDecodeError, zstandard.ZstdError,
+                  RuntimeError, OverflowError, KeyError, IndexError, MemoryError)
+"""What mcap's stream reader raises on corrupt bytes (besides EndOfFile for a short file)."""
 
 
 def _ends_with_magic(f: BinaryIO) -> bool:
@@ -102,7 +103,7 @@ def read_raw(path: str | Path, topics: Iterable[str] | None = None, *,
         raise RecordingError(f"{path}: cannot open recording: {exc}") from exc
     with f:
         finalized = _ends_with_magic(f)
-        tracked = _Tracked(f)
+        tracked = TrackedFile(f)
         schemas: dict[int, Schema] = {}
         channels: dict[int, tuple[str, str]] = {}
         records = StreamReader(tracked, validate_crcs=True, record_size_limit=_RECORD_SIZE_LIMIT).records  # type: ignore[arg-type]
@@ -121,7 +122,7 @@ def read_raw(path: str | Path, topics: Iterable[str] | None = None, *,
                 _log.warning("%s: truncated at byte %d (no footer); read the complete chunks before it",
                              path, tracked.offset)
                 return
-            except _CORRUPT as exc:
+            except CORRUPT_ERRORS as exc:
                 raise RecordingError(f"{path}: corrupt MCAP near byte {tracked.offset}: "
                                      f"{type(exc).__name__}: {exc}") from exc
             if isinstance(record, Schema):
