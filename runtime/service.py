@@ -25,7 +25,7 @@ Clock: every stamp on the bus and in the recording is ``time.time_ns()`` (one ho
 drivers stamp in it too). Ticks are scheduled on the monotonic clock. A joint state or depth
 frame stamped more than ``safety.staleness.stamp_future_s`` after its receipt (or
 ``stamp_past_s`` before it) is malformed input: rejected, counted (``messages_rejected``,
-``stamps_rejected`` in the summary), never used, so one sample stamped ahead cannot outrank
+``stamps_rejected_*`` in the summary's counters), never used, so one sample stamped ahead cannot outrank
 every truthful one after it.
 """
 
@@ -1164,7 +1164,7 @@ class RuntimeService:
                         "invalid_actions": self.session.invalid_actions}
         s.latency = {"frame_to_command": percentile_summary(self._latency_s)}
         s.counters = {"commands_sent": self._commands_sent, "messages_rejected": self._rejected,
-                      "stamps_rejected": dict(self._stamps_rejected),
+                      **{f"stamps_rejected_{k}": n for k, n in self._stamps_rejected.items()},
                       "joint_states": self._joint_latest.seq, "depth_frames": self._depth_latest.seq,
                       "record_ring_dropped": self._record_ring.dropped,
                       "late_records": self._late_records}
