@@ -27,12 +27,11 @@ stamps only), so this changes nothing but the recorded publish times.
 Fault injection (tests, demonstrations): the query ``<ns>/twin/inject`` with a ``std_msgs/String``
 payload ``pause_depth`` / ``resume_depth`` (the scanner keeps its liveliness but sends no frames)
 or ``scanner_off`` / ``scanner_on`` (the scanner driver stops and drops its liveliness token, or
-starts again) or ``mute_contacts`` (no ``twin/contact`` for :data:`CONTACT_MUTE_S`: what an
-operator who guides a scanner off a tooth by hand acknowledges, so the runtime accepts a reset
-and retracts; the soak uses it instead of restarting the twin) answers with a ``std_msgs/String``
-naming what it did. ``--realtime-priority N``
-runs the arm's 1 kHz driver thread under SCHED_FIFO, so the simulated robot keeps its rate on a
-busy host. ``--parent-pid PID`` (what ``oralscan-runtime --robot twin`` passes) ends the twin when
+starts again) or ``mute_contacts`` (no ``twin/contact`` for :data:`CONTACT_MUTE_S`: the stand-in
+for an operator who guides a scanner stuck on a tooth off it by hand, after which the runtime
+accepts a reset and retracts; the soak uses it instead of restarting the twin) answers with a
+``std_msgs/String`` naming what it did. ``--realtime-priority N`` runs the arm's 1 kHz driver
+thread under SCHED_FIFO, so the simulated robot keeps its rate on a busy host. ``--parent-pid PID`` (what ``oralscan-runtime --robot twin`` passes) ends the twin when
 that process ends, SIGKILL included (:func:`die_with_parent`): no orphaned twin keeps following a
 commander or joins the next runtime on the same port.
 """
