@@ -591,7 +591,9 @@ class RuntimeService:
         # Newest joint state that decodes, is stamped near its receipt and moves time forward:
         # a malformed sample never masks the valid ones around it, a re-sent (frozen) state is
         # not fresh news, and one stamped ahead of the clock cannot outrank every later state.
+        # Every sample of the tick (2-3 at 250 Hz) is decoded, so each refused one is counted.
         staleness = self.cfg.safety.staleness
+        newest = None
         for rec in reversed(self._joint_tick_ring.drain()):
             try:
                 stamp, q, dq = protocol.joint_state_arrays(rec.decode())
@@ -601,11 +603,10 @@ class RuntimeService:
             if stamp_violation(stamp, rec.recv_ns, staleness) is not None:
                 self._rejected += 1
                 self._stamps_rejected["joint_states"] += 1
-                continue
-            if self._joint_stamp is None or stamp > self._joint_stamp:
-                self._q_meas, self._dq_meas, self._joint_recv_ns = q, dq, rec.recv_ns
-                self._joint_stamp = stamp
-            break
+            elif newest is None:
+                newest = stamp, q, dq, rec.recv_ns
+        if newest is not None and (self._joint_stamp is None or newest[0] > self._joint_stamp):
+            self._joint_stamp, self._q_meas, self._dq_meas, self._joint_recv_ns = newest
         got = self._depth_latest.get_newer(self._seen["depth"])
         if got is not None:
             self._seen["depth"], rec = got
