@@ -30,24 +30,31 @@ stamps only), so this changes nothing but the recorded publish times.
 Fault injection (tests, demonstrations): the query ``<ns>/twin/inject`` with a ``std_msgs/String``
 payload ``pause_depth`` / ``resume_depth`` (the scanner keeps its liveliness but sends no frames)
 or ``scanner_off`` / ``scanner_on`` (the scanner driver stops and drops its liveliness token, or
-starts again) answers with a ``std_msgs/String`` naming what it did. On a hardened bus
-(``--security FILE`` with the ``twin`` role) the ACL grants that query to nobody: no stranger can
-inject faults. The twin's driver subscribes to ``runtime/estop`` and brakes on its own. ``--realtime-priority N``
-runs the arm's 1 kHz driver thread under SCHED_FIFO, so the simulated robot keeps its rate on a
-busy host.
+starts again) or ``mute_contacts`` (no ``twin/contact`` for :data:`CONTACT_MUTE_S`: the stand-in
+for an operator who guides a scanner stuck on a tooth off it by hand, after which the runtime
+accepts a reset and retracts; the soak uses it instead of restarting the twin) answers with a
+``std_msgs/String`` naming what it did. On a hardened bus (``--security FILE`` with the ``twin``
+role) the ACL grants that query to nobody: no stranger can inject faults. The twin's driver
+subscribes to ``runtime/estop`` and brakes on its own. ``--realtime-priority N`` runs the arm's
+1 kHz driver thread under SCHED_FIFO, so the simulated robot keeps its rate on a busy host.
+``--parent-pid PID`` (what ``oralscan-runtime --robot twin`` passes) ends the twin when that
+process ends, SIGKILL included (:func:`die_with_parent`): no orphaned twin keeps following a
+commander or joins the next runtime on the same port.
 """
 
 from __future__ import annotations
 
 import argparse
+import ctypes
 import json
+import os
 import signal
 import sys
 import threading
 import time
 from collections import deque
 from pathlib import Path
-from typing import Iterator
+from typing import Callable, Iterator
 
 import numpy as np
 
@@ -69,7 +76,8 @@ from oralscan.sim_twin.scanner import SimScanner, SimScannerConfig, depth_to_poi
 from oralscan.sim_twin.world import World
 from oralscan.drivers.cli_common import finish_parser
 
-__all__ = ["SimClock", "TwinArm", "TwinDepthSource", "Evaluator", "resolve_jaw", "inject_key", "main"]
+__all__ = ["SimClock", "TwinArm", "TwinDepthSource", "Evaluator", "resolve_jaw", "inject_key",
+           "die_with_parent", "trim_heap", "main"]
 
 # The runtime's RuntimeStatus states that mean "the scan is over".
 _STATE_DONE, _STATE_FAULT, _STATE_RETRACT, _STATE_SCANNING = 3, 4, 5, 2
@@ -96,6 +104,51 @@ def resolve_jaw(spec: str, arch: str = "lower") -> JawModel:
     if not 0 <= n < len(seeds):
         raise ValueError(f"jaw {spec!r}: index {n} outside the {kind} split (0..{len(seeds) - 1})")
     return generate_jaw(int(seeds[n]), arch)
+
+
+_PR_SET_PDEATHSIG = 1  # <linux/prctl.h>
+CONTACT_MUTE_S = 5.0
+"""How long ``mute_contacts`` keeps the twin from publishing contacts (s)."""
+HEAP_TRIM_PERIOD_S = 10.0
+"""How often the twin's main loop hands freed heap memory back to the OS (:func:`trim_heap`)."""
+
+
+def trim_heap() -> bool:
+    """Return the free memory at the top and inside glibc's malloc arenas to the OS
+    (``malloc_trim(0)``); False where the C library has no ``malloc_trim`` (not glibc).
+
+    Why: the twin's threads (the 1 kHz arm, the renderer, the evaluator, Zenoh's) allocate and
+    free depth frames, point arrays and payloads of varying sizes in their own arenas; glibc keeps
+    what they free, and the twin's RSS rose in 5–35 MB steps, by ~100–375 MB/h in a soak (while
+    the memory Python code held stayed flat, tracemalloc). One trim gave back 40–55 MB.
+    """
+    libc = ctypes.CDLL(None)
+    trim = getattr(libc, "malloc_trim", None)
+    if trim is None:
+        return False
+    trim(0)
+    return True
+
+
+def die_with_parent(parent_pid: int) -> bool:
+    """Ask Linux to send this process SIGTERM when its parent dies (``prctl(PR_SET_PDEATHSIG)``,
+    which also fires on the parent's SIGKILL), then check the parent is still ``parent_pid``:
+    a parent that died before the request leaves this process already adopted by another.
+
+    The signal follows the parent *thread* that started this process: the runtime starts the
+    twin from its main thread, which lives as long as the runtime.
+
+    Returns:
+        False when the parent is already gone (the caller should exit); True otherwise.
+
+    Raises:
+        OSError: prctl failed (not Linux, or refused), with the errno's message.
+    """
+    libc = ctypes.CDLL(None, use_errno=True)
+    if libc.prctl(_PR_SET_PDEATHSIG, int(signal.SIGTERM), 0, 0, 0) != 0:
+        err = ctypes.get_errno()
+        raise OSError(err, f"prctl(PR_SET_PDEATHSIG): {os.strerror(err)}")
+    return os.getppid() == int(parent_pid)
 
 
 def inject_key(namespace: str) -> str:
@@ -404,7 +457,8 @@ class _ScannerSwitch:
             return True
 
 
-def _serve_inject(query, scanner: _ScannerSwitch, source: TwinDepthSource, key: str) -> None:
+def _serve_inject(query, scanner: _ScannerSwitch, source: TwinDepthSource, key: str,
+                  mute_contacts: Callable[[], None]) -> None:
     """Apply one fault-injection request and answer it (main loop thread)."""
     try:
         what = protocol.decode(protocol.STRING, query.payload.to_bytes()).data.strip() \
@@ -415,7 +469,8 @@ def _serve_inject(query, scanner: _ScannerSwitch, source: TwinDepthSource, key: 
     actions = {"pause_depth": lambda: source.paused.set() or "depth paused",
                "resume_depth": lambda: source.paused.clear() or "depth resumed",
                "scanner_off": lambda: "scanner driver stopped" if scanner.off() else "scanner was off",
-               "scanner_on": lambda: "scanner driver started" if scanner.on() else "scanner was on"}
+               "scanner_on": lambda: "scanner driver started" if scanner.on() else "scanner was on",
+               "mute_contacts": lambda: mute_contacts() or f"contacts muted for {CONTACT_MUTE_S} s"}
     if what not in actions:
         query.reply_err(f"twin/inject: unknown request {what!r}; one of {sorted(actions)}".encode())
         return
@@ -438,11 +493,16 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--realtime-priority", type=int, default=0, metavar="N",
                    help="SCHED_FIFO priority of the arm's 1 kHz driver thread (0: normal scheduling)")
     add_security_arguments(p)
+    p.add_argument("--parent-pid", type=int, default=None, metavar="PID",
+                   help="exit when this process (the parent) ends, SIGKILL included (Linux)")
     return finish_parser(p)
 
 
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
+    if args.parent_pid is not None and not die_with_parent(args.parent_pid):
+        print(f"oralscan-twin: the parent process {args.parent_pid} is gone; not starting", file=sys.stderr)
+        return 1
     try:
         jaw = resolve_jaw(args.jaw, args.arch)
     except (ValueError, OSError) as exc:
@@ -486,14 +546,26 @@ def main(argv: list[str] | None = None) -> int:
         scan_switch.on()
         eval_thread = threading.Thread(target=evaluator.run, args=(stop,), name="evaluator", daemon=True)
         eval_thread.start()
+        next_trim = time.monotonic() + HEAP_TRIM_PERIOD_S
+        muted_until = [0.0]  # monotonic s until which contacts are not published (mute_contacts)
+
+        def mute() -> None:
+            muted_until[0] = time.monotonic() + CONTACT_MUTE_S
+
         try:
             while not stop.wait(0.01):
+                if time.monotonic() >= next_trim:
+                    trim_heap()
+                    next_trim = time.monotonic() + HEAP_TRIM_PERIOD_S
                 for query in requests.drain():
                     try:
-                        _serve_inject(query, scan_switch, source, inject_key(args.namespace))
+                        _serve_inject(query, scan_switch, source, inject_key(args.namespace), mute)
                     finally:
                         query.drop()
-                for ev in arm.take_contacts():
+                contacts = arm.take_contacts()
+                if time.monotonic() < muted_until[0]:
+                    contacts = []
+                for ev in contacts:
                     T = world.T_world_frame("scanner")
                     contact_pub.put(protocol.make(
                         protocol.CONTACT_EVENT, header=protocol.header(clock.stamp(ev.time_ns), "world"),
