@@ -31,6 +31,7 @@ from mcap.records import Channel, Footer, Header, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, Writer
 
+from oralscan.drivers.cli_common import finish_parser
 from oralscan.drivers.scanner.mcap_reader import CORRUPT_ERRORS, RecordingError, TrackedFile
 from oralscan.runtime.recorder import RecorderConfig
 
@@ -134,7 +135,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("input", type=Path, help="the crashed recording (.mcap); left unchanged")
     p.add_argument("output", type=Path, nargs="?", default=None,
                    help="the repaired recording (default: INPUT with .repaired.mcap; must not exist)")
-    args = p.parse_args(argv)
+    args = finish_parser(p).parse_args(argv)
     output = args.output or args.input.with_suffix(".repaired.mcap")
     try:
         report = repair(args.input, output)
