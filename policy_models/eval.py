@@ -50,7 +50,10 @@ __all__ = ["PAPER_MAIN", "PAPER_TERMINATION", "JawRef", "EvalSettings", "parse_p
            "make_policy", "run_episode", "aggregate", "format_tables", "recompute_metrics",
            "evaluate", "main"]
 
-BASELINES = ("dense-sweep", "nbv-volumetric", "nbv-frontier", "hold")
+BASELINES = ("dense-sweep", "nbv-volumetric", "nbv-frontier", "planned-teacher", "hold")
+
+PRIVILEGED = ("dense-sweep", "planned-teacher")
+"""Baselines that read the jaw model (and, for the teacher, the twin's true coverage state)."""
 
 PAPER_MAIN: dict[str, dict[str, Any]] = {
     "dense-sweep": {"method": "Anatomy-Guided Dense Sweep", "cd": 0.00784, "avg_cov": 47.28, "q10": 3.79,
@@ -142,12 +145,15 @@ def jaw_refs(spec: str, arch: str = "lower") -> list[JawRef]:
 def make_policy(label: str, kind: str, arg: str | None, rollout: LockstepRollout) -> Policy:
     """Build a policy for one episode (scripted ones get the rollout's jaw placement and workspace)."""
     from oralscan.policy_models.baselines import (DenseSweepPolicy, FrontierNBVPolicy, HoldPolicy,
-                                                  VolumetricNBVPolicy)
+                                                  PlannedTeacherPolicy, VolumetricNBVPolicy)
     ws = rollout.cfg.workspace
     if kind == "onnx":
         return OnnxPolicy(arg)
     if kind == "dense-sweep":
         return DenseSweepPolicy(rollout.jaw, rollout.T_world_jaw, ws, rollout.kinematics, q_plan=rollout.q_start)
+    if kind == "planned-teacher":
+        return PlannedTeacherPolicy(rollout.jaw, rollout.T_world_jaw, ws, rollout.tracker, rollout.q_start,
+                                    rollout.kinematics, T_world_base=rollout.T_world_base)
     if kind == "nbv-volumetric":
         return VolumetricNBVPolicy(ws, rollout.kinematics)
     if kind == "nbv-frontier":

@@ -3,6 +3,8 @@
 - :class:`DenseSweepPolicy` (``dense-sweep``): Anatomy-Guided Dense Sweep, privileged jaw model;
 - :class:`VolumetricNBVPolicy` (``nbv-volumetric``): Volumetric Information-Gain NBV;
 - :class:`FrontierNBVPolicy` (``nbv-frontier``): Surface-Frontier NBV;
+- :class:`PlannedTeacherPolicy` (``planned-teacher``): privileged planned teacher (jaw model and
+  the twin's true coverage state; simulation only, the label source for training);
 - :class:`HoldPolicy` (``hold``): the do-nothing reference (zero action every step).
 
 All filter their candidate views with :mod:`.view_filter`.
@@ -15,6 +17,7 @@ from oralscan.runtime.policy import Policy
 from .dense_sweep import DenseSweepConfig, DenseSweepPolicy
 from .nbv_frontier import FrontierNBVConfig, FrontierNBVPolicy
 from .nbv_volumetric import VolumetricNBVConfig, VolumetricNBVPolicy
+from .planned_teacher import PlannedTeacherConfig, PlannedTeacherPolicy
 from .view_filter import ViewFilter, ViewFilterConfig, relative_action
 
 
@@ -32,5 +35,5 @@ class HoldPolicy(Policy):
 
 
 __all__ = ["DenseSweepConfig", "DenseSweepPolicy", "FrontierNBVConfig", "FrontierNBVPolicy",
-           "VolumetricNBVConfig", "VolumetricNBVPolicy", "ViewFilter", "ViewFilterConfig",
+           "VolumetricNBVConfig", "VolumetricNBVPolicy", "PlannedTeacherConfig", "PlannedTeacherPolicy", "ViewFilter", "ViewFilterConfig",
            "relative_action", "HoldPolicy"]
