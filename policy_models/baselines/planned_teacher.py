@@ -77,15 +77,15 @@ class PlannedTeacherConfig:
 
     working_distance: float = param(0.0115, lo=0.003, hi=0.02, unit="m",
                                     doc="z-depth of the aimed surface point in the scanner frame (scanner mid range)")
-    buccal_tilt_deg: float = param(35.0, lo=0.0, hi=80.0, unit="deg",
+    buccal_tilt_deg: float = param(25.0, lo=0.0, hi=80.0, unit="deg",
                                    doc="backbone buccal pass: view tilt from the crown axis toward the buccal side")
-    lingual_tilt_deg: float = param(35.0, lo=0.0, hi=80.0, unit="deg",
+    lingual_tilt_deg: float = param(25.0, lo=0.0, hi=80.0, unit="deg",
                                     doc="backbone lingual pass: view tilt from the crown axis toward the lingual side")
     tilt_retry_deg: float = param(15.0, lo=1.0, hi=45.0, unit="deg",
                                   doc="an IK-infeasible backbone keyframe is retried this much closer to the crown axis")
-    keyframe_spacing: float = param(0.005, lo=0.001, hi=0.03, unit="m",
+    keyframe_spacing: float = param(0.008, lo=0.001, hi=0.03, unit="m",
                                     doc="backbone keyframes along a tooth's mesiodistal axis, at most this far apart")
-    axis_blends: tuple[float, ...] = param((0.0, 0.35, 0.7), lo=0.0, hi=1.0,
+    axis_blends: tuple[float, ...] = param((0.0, 0.5), lo=0.0, hi=1.0,
                                            doc="candidate views look against a region's mean normal blended this much toward the crown axis")
     min_region_samples: int = param(8, lo=1, hi=1000, doc="tooth regions with fewer reference samples get no candidate views")
     occlusion_margin: float = param(5.0e-4, lo=0.0, hi=0.005, unit="m",
@@ -96,13 +96,16 @@ class PlannedTeacherConfig:
                                   doc="teeth below this coverage have their uncovered samples weighted by needy_weight")
     needy_weight: float = param(4.0, lo=1.0, hi=100.0, doc="gain weight of uncovered samples on needy teeth")
     min_gain: float = param(20.0, lo=0.0, hi=1e6, doc="gap views gaining less (weighted samples) are not worth a trip")
-    diagonal_roll: bool = param(False, doc="backbone rolls put the view's turn on a TCP x–y diagonal (√2 faster turns)")
-    smooth_window: int = param(2, lo=0, hi=20, doc="backbone view directions are averaged over this many keyframes each side")
+    passes: tuple[str, ...] = param(("occlusal", "buccal", "lingual"), choices=("occlusal", "buccal", "lingual"),
+                                    doc="backbone passes in order (occlusal: anterior teeth to the first distal end)")
+    smooth_window: int = param(3, lo=0, hi=20, doc="backbone view directions are averaged over this many keyframes each side")
     step_fill: float = param(0.95, lo=0.3, hi=1.0,
                              doc="planned steps use at most this fraction of the per-component action limit")
-    stall_steps: int = param(3, lo=1, hi=50, doc="decisions without progress before a keyframe / view counts as failed")
-    stall_progress: float = param(0.05, lo=0.0, hi=1.0,
-                                  doc="progress below this many action steps of distance per decision is a stall")
+    stall_steps: int = param(2, lo=1, hi=50, doc="stalled decisions in a row before a keyframe / view counts as failed")
+    stall_cost: float = param(0.5, lo=0.01, hi=1.0,
+                              doc="a commanded pose still more than this many actions away at the next decision is a stall")
+    max_ik_checks: int = param(3, lo=1, hi=50, doc="gap views tried with IK (from the current joints) per choice, best score first")
+    gap_shortlist: int = param(24, lo=1, hi=1000, doc="gap views with the highest gains whose motion cost is scored")
     lookahead: int = param(12, lo=1, hi=200, doc="path poses searched ahead for the farthest one within one action")
     sample_stride: int = param(2, lo=1, hi=64, doc="every n-th reference sample is used for the gap-view gains")
     filter: ViewFilterConfig = param(default_factory=ViewFilterConfig,
@@ -144,31 +147,18 @@ def _pose(target: np.ndarray, R: np.ndarray, depth: float, tcp_offset: float) ->
     return T
 
 
-def _smooth_rolls(dirs: np.ndarray, x0: np.ndarray, diagonal: bool, window: int) -> np.ndarray:
-    """(n, 3, 3) frames looking along ``dirs`` (n, 3) (moving-averaged over ``window`` neighbours
-    each side), rolls continuous from the scanner x axis ``x0`` (3,).
-
-    With ``diagonal`` the roll puts the smoothed turn of the view direction on a diagonal of the
-    TCP x–y plane (both rotation components share it: √2 the turn per action), else it is the
-    minimal roll change (parallel transport)."""
+def _smooth_rolls(dirs: np.ndarray, x0: np.ndarray, window: int) -> np.ndarray:
+    """(n, 3, 3) frames looking along ``dirs`` (n, 3), moving-averaged over ``window``
+    neighbours each side, with the minimal roll change from the scanner x axis ``x0`` (3,)."""
     n = len(dirs)
     csum = np.concatenate([np.zeros((1, 3)), np.cumsum(dirs, axis=0)])
     lo, hi = np.maximum(np.arange(n) - window, 0), np.minimum(np.arange(n) + window + 1, n)
     sm = (csum[hi] - csum[lo]) / (hi - lo)[:, None]
-    sm /= np.linalg.norm(sm, axis=1, keepdims=True)
     out = np.zeros((n, 3, 3))
     x_prev = np.asarray(x0, dtype=np.float64)
     for k in range(n):
-        d = sm[k]
-        R = _frame(d, x_prev)
-        axis = np.cross(d, sm[min(k + window, n - 1)] - sm[max(k - window, 0)])
-        if diagonal and np.linalg.norm(axis) > 0.05:
-            a = axis / np.linalg.norm(axis)
-            b = np.cross(d, a)
-            options = [math.cos(t) * a + math.sin(t) * b for t in (np.arange(4) * 0.5 + 0.25) * math.pi]
-            R = _frame(d, max(options, key=lambda o: float(o @ x_prev)))
-        out[k] = R
-        x_prev = R[:, 0]
+        out[k] = _frame(sm[k], x_prev)
+        x_prev = out[k][:, 0]
     return out
 
 
@@ -311,8 +301,12 @@ class PlannedTeacherPolicy(Policy):
         T0 = self.filter.T_world_base @ self.filter.kinematics.fk(q0, "tcp")
         self.backbone = self._backbone(jaw, q0, T0)
         """list of (4, 4) T_world_tcp keyframes of the sweep, IK-feasible as a chain."""
-        self.views = self._reachable(candidate_views(jaw, self.T_world_jaw, tracker.reference, self.filter.tcp_offset, cfg), q0)
-        """The IK-reachable gap-view candidates."""
+        self._T0 = T0
+        self._backbone_path = _densify(T0, self.backbone, cfg.step_fill)
+        views = candidate_views(jaw, self.T_world_jaw, tracker.reference, self.filter.tcp_offset, cfg)
+        self.views = views.subset(self.filter.geometric_ok(views.T, views.target))
+        """The gap-view candidates passing the geometric checks (IK is checked when one is chosen,
+        from the joints then)."""
         self._sample_idx, self._vis = self._visibility(jaw)
         self.reset()
 
@@ -346,9 +340,16 @@ class PlannedTeacherPolicy(Policy):
             return Rw @ (o + R @ p) + tw, Rw @ (R @ d)
 
         anterior_half = order[: (len(order) + 1) // 2][::-1]        # anterior teeth → first distal end
-        plan = (run(anterior_half, 0.0, 0.0) + run(order, 1.0, math.radians(c.buccal_tilt_deg))
-                + run(order[::-1], -1.0, math.radians(c.lingual_tilt_deg)))
-        rolls = _smooth_rolls(np.array([view(*k)[1] for k in plan]), T0[:3, 0], c.diagonal_roll, c.smooth_window)
+        plan, forward = [], True
+        for name in c.passes:
+            if name == "occlusal":
+                plan += run(anterior_half, 0.0, 0.0)
+                continue
+            teeth = order if forward else order[::-1]
+            side, tilt = (1.0, c.buccal_tilt_deg) if name == "buccal" else (-1.0, c.lingual_tilt_deg)
+            plan += run(teeth, side, math.radians(tilt))
+            forward = not forward
+        rolls = _smooth_rolls(np.array([view(*k)[1] for k in plan]), T0[:3, 0], c.smooth_window)
         kept, q = [], q0
         for (t, x, side, tilt), R in zip(plan, rolls):
             tilts = [tilt] if side == 0.0 else sorted({max(0.0, tilt - k * math.radians(c.tilt_retry_deg))
@@ -364,21 +365,6 @@ class PlannedTeacherPolicy(Policy):
                     q = q_sol
                     break
         return kept
-
-    def _reachable(self, views: ViewCandidates, q0: np.ndarray) -> ViewCandidates:
-        """The candidates passing the geometric checks and IK (warm-started from the last
-        reachable neighbour along the arch, then from ``q0``)."""
-        vf = self.filter
-        ok = vf.geometric_ok(views.T, views.target)
-        q_prev = q0
-        for i in np.flatnonzero(ok):
-            good, q = vf.ik(q_prev, views.T[i])
-            if not good and q_prev is not q0:
-                good, q = vf.ik(q0, views.T[i])
-            ok[i] = good
-            if good:
-                q_prev = q
-        return views.subset(ok)
 
     def _visibility(self, jaw: JawModel) -> tuple[np.ndarray, tuple[np.ndarray, np.ndarray]]:
         """(sample indices used (m,), (candidate (v,), position into the used samples (v,)) of
@@ -415,34 +401,38 @@ class PlannedTeacherPolicy(Policy):
         self._keyframes = keyframes
         self._i = -1                       # index of the last path pose commanded
 
-    def _next_gap_view(self, T_now: np.ndarray) -> bool:
-        """Choose the next gap view from the true coverage state; False when none is worth it."""
+    def _next_gap_view(self, T_now: np.ndarray) -> str:
+        """Choose the next gap view from the true coverage state: "chosen", "retry" (the
+        shortlist's best were IK-infeasible, marked failed) or "none" (nothing worth a trip)."""
         c, tr = self.cfg, self.tracker
         unc = ~tr.covered[self._sample_idx]
         needy = np.nan_to_num(tr.tooth_coverage, nan=1.0) < c.needy_coverage
         ti = tr.reference.tooth_index[self._sample_idx]
         w = unc * np.where(~tr.reference.is_gum[self._sample_idx] & needy[ti], c.needy_weight, 1.0)
-        best, best_score = None, 0.0
         owner, seen = self._vis
         gains = np.bincount(owner, weights=w[seen], minlength=len(self.views.T))
         gains[self._failed] = 0.0
-        order = np.argsort(-gains, kind="stable")[:24]
-        for i in order:
-            if gains[i] < c.min_gain:
+        order = np.argsort(-gains, kind="stable")[:c.gap_shortlist]
+        order = order[gains[order] >= c.min_gain]
+        if not len(order):
+            return "none"
+        scores = gains[order] / (np.array([step_cost(T_now, self.views.T[i]) for i in order]) + 1.0)
+        best = None
+        for i in order[np.argsort(-scores, kind="stable")][:c.max_ik_checks]:
+            if self.filter.ik(self._q, self.views.T[i])[0]:
+                best = int(i)
                 break
-            score = gains[i] / (step_cost(T_now, self.views.T[i]) + 1.0)
-            if score > best_score:
-                best, best_score = int(i), score
-        if best is None:
-            return False
+            self._failed[i] = True
+        if best is None:           # all IK-infeasible from here: choose again at the next decision
+            return "retry"
         self._view = best
         self._path_to(T_now, [self.views.T[best]])
-        return True
+        return "chosen"
 
     # ------------------------------------------------------------------------- Policy
     def reset(self) -> None:
         """Start a new episode: the backbone first, then gap views."""
-        self._phase = "backbone"
+        self._phase = "start"
         self._keyframes: list[np.ndarray] = []
         self._path = np.zeros((0, 4, 4))
         self._owner = np.zeros(0, dtype=np.int64)
@@ -450,13 +440,12 @@ class PlannedTeacherPolicy(Policy):
         self._view: int | None = None
         self._failed = np.zeros(len(self.views.T), dtype=bool)
         self._stall = 0
-        self._last_cost: float | None = None
         self.replans = 0
         """Re-plans after a failed keyframe or view in this episode."""
 
     @property
     def phase(self) -> str:
-        """"backbone", "gaps" or "done"."""
+        """"start" (before the first act), "backbone", "gaps" or "done"."""
         return self._phase
 
     def act(self, memory: np.ndarray, proprio: np.ndarray) -> np.ndarray:
@@ -464,16 +453,20 @@ class PlannedTeacherPolicy(Policy):
         pose (module docstring); ``memory`` is unused (the teacher reads the true coverage)."""
         c = self.cfg
         T_now = tcp_pose_from_proprio(proprio, self.workspace)
-        if self._phase == "backbone" and not len(self._path):
-            self._path_to(T_now, list(self.backbone))
-        # progress toward the pose commanded last step (a stall = IK failure / joint limit)
+        if self._phase == "start":
+            self._phase = "backbone"
+            if step_cost(T_now, self._T0) <= 1.0:      # at the planned start: the path made at construction
+                self._path, self._owner = self._backbone_path
+                self._keyframes, self._i = list(self.backbone), -1
+            else:
+                self._path_to(T_now, list(self.backbone))
+        # did the arm get to the pose commanded last step? (no: IK failure, joint limit)
         if self._i >= 0:
-            cost = step_cost(T_now, self._path[self._i])
-            moved = self._last_cost is None or self._last_cost - cost >= c.stall_progress
-            self._stall = 0 if (moved or cost < 0.25) else self._stall + 1
-            self._last_cost = cost
+            reached = step_cost(T_now, self._path[self._i]) <= c.stall_cost
+            self._stall = 0 if reached else self._stall + 1
             if self._stall >= c.stall_steps:
                 self._skip(T_now)
+        self._q = np.asarray(proprio[:7], dtype=np.float64)
         while True:
             if self._i + 1 >= len(self._path):
                 if not self._advance_phase(T_now):
@@ -486,27 +479,27 @@ class PlannedTeacherPolicy(Policy):
                     k = j
                 elif j > k + 1:
                     break
-            if k != self._i:
-                self._last_cost = None
             self._i = k
             return _action(T_now, self._path[k])
 
     def _advance_phase(self, T_now: np.ndarray) -> bool:
-        """The path is done: plan the next gap view (False: nothing left, hold)."""
+        """The path is done: plan the next gap view (False: hold still this decision)."""
         if self._phase in ("backbone", "gaps"):
             self._phase = "gaps"
-            if self._next_gap_view(T_now):
+            self._path, self._i = np.zeros((0, 4, 4)), -1
+            outcome = self._next_gap_view(T_now)
+            if outcome == "chosen":
                 return True
+            if outcome == "retry":
+                return False
         self._phase = "done"
-        self._path = np.zeros((0, 4, 4))
-        self._i = -1
+        self._path, self._i = np.zeros((0, 4, 4)), -1
         return False
 
     def _skip(self, T_now: np.ndarray) -> None:
         """The arm stalls: mark the current keyframe / view failed and re-plan from ``T_now``."""
         self.replans += 1
         self._stall = 0
-        self._last_cost = None
         if self._phase == "backbone":
             rest = self._keyframes[int(self._owner[self._i]) + 1:]
             self._path_to(T_now, rest)
