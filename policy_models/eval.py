@@ -7,7 +7,8 @@ Usage::
 
 Policies: ``onnx:FILE`` (an exported policy, run by :class:`~oralscan.runtime.policy.OnnxPolicy`),
 ``random-net[:SEED]`` (a randomly initialised actor exported to ONNX first, the floor),
-``dense-sweep``, ``nbv-volumetric``, ``nbv-frontier`` (:mod:`oralscan.policy_models.baselines`)
+``dense-sweep``, ``nbv-volumetric``, ``nbv-frontier``, ``planned-teacher`` (privileged: it reads
+the twin's true coverage state; its rows are marked "(privileged)") (:mod:`oralscan.policy_models.baselines`)
 and ``hold`` (never moves). Jaws: ``held-out`` | ``train`` (generator seeds) or a folder of
 Teeth3DS files; episode i scans jaw i mod (number of jaws) with scanner-noise seed ``seed + i``.
 
@@ -46,14 +47,14 @@ from oralscan.sim_twin.jaws import HELD_OUT_SEEDS, TRAIN_SEEDS, JawModel, Refere
 from oralscan.sim_twin.metrics import EpisodeMetrics, episode_metrics
 from oralscan.sim_twin.rollout import EpisodeResult, LockstepRollout, RolloutConfig
 
-__all__ = ["PAPER_MAIN", "PAPER_TERMINATION", "JawRef", "EvalSettings", "parse_policy", "jaw_refs",
+__all__ = ["PAPER_MAIN", "PAPER_TERMINATION", "PRIVILEGED", "JawRef", "EvalSettings", "parse_policy", "jaw_refs",
            "make_policy", "run_episode", "aggregate", "format_tables", "recompute_metrics",
            "evaluate", "main"]
 
 BASELINES = ("dense-sweep", "nbv-volumetric", "nbv-frontier", "planned-teacher", "hold")
 
-PRIVILEGED = ("dense-sweep", "planned-teacher")
-"""Baselines that read the jaw model (and, for the teacher, the twin's true coverage state)."""
+PRIVILEGED = ("planned-teacher",)
+"""Policies that read the twin's true coverage state (simulation only): their table rows say so."""
 
 PAPER_MAIN: dict[str, dict[str, Any]] = {
     "dense-sweep": {"method": "Anatomy-Guided Dense Sweep", "cd": 0.00784, "avg_cov": 47.28, "q10": 3.79,
@@ -315,13 +316,14 @@ def format_tables(agg: dict[str, dict[str, Any]], markdown: bool = False) -> str
     main_rows, term_rows = [], []
     for label, a in agg.items():
         n = a["episodes"]
-        main_rows.append((label, f"{a['cd']:.5f}", f"{a['avg_cov']:.2f}", f"{a['q10']:.2f}", f"{a['auc']:.4f}",
+        name = f"{label} (privileged)" if _kind_of(label) in PRIVILEGED else label
+        main_rows.append((name, f"{a['cd']:.5f}", f"{a['avg_cov']:.2f}", f"{a['q10']:.2f}", f"{a['auc']:.4f}",
                           f"{a['success']} / {n}"))
         ref = PAPER_MAIN.get(_kind_of(label))
         if ref is not None:
             main_rows.append((f"  paper: {ref['method']}", f"{ref['cd']:.5f}", f"{ref['avg_cov']:.2f}",
                               f"{ref['q10']:.2f}", f"{ref['auc']:.4f}", ref["success"]))
-        term_rows.append((label, f"{a['executed_steps']:.1f}", f"{a['term_success']} / {n}",
+        term_rows.append((name, f"{a['executed_steps']:.1f}", f"{a['term_success']} / {n}",
                           f"{a['term_horizon']} / {n}", f"{a['term_far']} / {n}", f"{a['policy_ms_p95']:.1f}"))
     for key in ("coverage-only", "full-reward"):
         ref = PAPER_MAIN[key]
@@ -473,7 +475,8 @@ def _markdown(report: dict[str, Any], agg: dict[str, dict[str, Any]]) -> str:
 def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="oralscan-eval", description=__doc__.split("\n")[0])
     p.add_argument("--policy", action="append", required=True,
-                   help="onnx:FILE | random-net[:SEED] | dense-sweep | nbv-volumetric | nbv-frontier | hold (repeatable)")
+                   help="onnx:FILE | random-net[:SEED] | dense-sweep | nbv-volumetric | nbv-frontier | "
+                        "planned-teacher (privileged) | hold (repeatable)")
     p.add_argument("--jaws", default="held-out", help="held-out | train | folder of Teeth3DS files (default held-out)")
     p.add_argument("--arch", default="lower", choices=("lower", "upper"), help="arch to scan (default lower)")
     p.add_argument("--episodes", type=int, default=10, help="episodes per policy (default 10)")

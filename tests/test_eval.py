@@ -111,6 +111,15 @@ def test_tables_put_the_paper_rows_beside_ours():
     assert "0 / 10" in lines[i] and "92.58" in text
 
 
+def test_the_planned_teacher_row_is_marked_privileged():
+    assert ev.parse_policy("planned-teacher") == ("planned-teacher", None)
+    row = {"episodes": 1, "cd": 0.001, "avg_cov": 80.0, "q10": 70.0, "auc": 0.6, "success": 0,
+           "executed_steps": 150.0, "term_success": 0, "term_horizon": 1, "term_far": 0, "policy_ms_p95": 5.0}
+    lines = ev.format_tables({"planned-teacher": row, "hold": row}).splitlines()
+    assert sum(line.startswith("planned-teacher (privileged)") for line in lines) == 2     # both tables
+    assert not any("hold (privileged)" in line for line in lines)
+
+
 @pytest.mark.slow
 def test_parallel_episodes_equal_serial_ones(tmp_path):
     argv = ["--policy", "nbv-volumetric", "--jaws", "held-out", "--episodes", "2", "--horizon", "6", "--quiet"]

@@ -349,6 +349,8 @@ class PlannedTeacherPolicy(Policy):
             side, tilt = (1.0, c.buccal_tilt_deg) if name == "buccal" else (-1.0, c.lingual_tilt_deg)
             plan += run(teeth, side, math.radians(tilt))
             forward = not forward
+        if not plan:
+            return []
         rolls = _smooth_rolls(np.array([view(*k)[1] for k in plan]), T0[:3, 0], c.smooth_window)
         kept, q = [], q0
         for (t, x, side, tilt), R in zip(plan, rolls):
