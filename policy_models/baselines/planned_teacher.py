@@ -19,8 +19,10 @@ therefore has two parts:
    not ~80. Keyframes whose IK (chained from the start joints) fails are retried at smaller
    tilts, then dropped.
 2. **Gap views** (re-planned from the true coverage state): candidate views
-   (:func:`candidate_views`: occlusal, buccal, lingual, mesial and distal views of every tooth at
-   the working distance, within the incidence limit, IK-checked from the start joints) each see
+   (:func:`candidate_views`: occlusal, buccal, lingual, mesial and distal views of every tooth
+   region at the working distance; kept when they pass the shared workspace / field-of-view /
+   depth checks; reachability is learnt in the episode: a view the arm stalls on is marked
+   failed) each see
    a precomputed set of reference samples (ray-cast against the jaw mesh, front-facing within
    ``max_incidence_deg``). When the backbone is done, and again whenever a gap view is reached
    or fails, the next view is the one with the best gain / (steps to reach it + 1), gain =
@@ -104,7 +106,6 @@ class PlannedTeacherConfig:
     stall_steps: int = param(2, lo=1, hi=50, doc="stalled decisions in a row before a keyframe / view counts as failed")
     stall_cost: float = param(0.5, lo=0.01, hi=1.0,
                               doc="a commanded pose still more than this many actions away at the next decision is a stall")
-    max_ik_checks: int = param(3, lo=1, hi=50, doc="gap views tried with IK (from the current joints) per choice, best score first")
     gap_shortlist: int = param(24, lo=1, hi=1000, doc="gap views with the highest gains whose motion cost is scored")
     lookahead: int = param(12, lo=1, hi=200, doc="path poses searched ahead for the farthest one within one action")
     sample_stride: int = param(2, lo=1, hi=64, doc="every n-th reference sample is used for the gap-view gains")
@@ -305,8 +306,7 @@ class PlannedTeacherPolicy(Policy):
         self._backbone_path = _densify(T0, self.backbone, cfg.step_fill)
         views = candidate_views(jaw, self.T_world_jaw, tracker.reference, self.filter.tcp_offset, cfg)
         self.views = views.subset(self.filter.geometric_ok(views.T, views.target))
-        """The gap-view candidates passing the geometric checks (IK is checked when one is chosen,
-        from the joints then)."""
+        """The gap-view candidates passing the geometric checks (unreachable ones fail by stalling)."""
         self._sample_idx, self._vis = self._visibility(jaw)
         self.reset()
 
@@ -404,8 +404,9 @@ class PlannedTeacherPolicy(Policy):
         self._i = -1                       # index of the last path pose commanded
 
     def _next_gap_view(self, T_now: np.ndarray) -> str:
-        """Choose the next gap view from the true coverage state: "chosen", "retry" (the
-        shortlist's best were IK-infeasible, marked failed) or "none" (nothing worth a trip)."""
+        """Choose the next gap view from the true coverage state: "chosen" or "none" (nothing
+        worth a trip). No IK here (act() stays cheap): a view the arm cannot reach stalls and is
+        marked failed by the stall check, which re-plans."""
         c, tr = self.cfg, self.tracker
         unc = ~tr.covered[self._sample_idx]
         needy = np.nan_to_num(tr.tooth_coverage, nan=1.0) < c.needy_coverage
@@ -419,14 +420,7 @@ class PlannedTeacherPolicy(Policy):
         if not len(order):
             return "none"
         scores = gains[order] / (np.array([step_cost(T_now, self.views.T[i]) for i in order]) + 1.0)
-        best = None
-        for i in order[np.argsort(-scores, kind="stable")][:c.max_ik_checks]:
-            if self.filter.ik(self._q, self.views.T[i])[0]:
-                best = int(i)
-                break
-            self._failed[i] = True
-        if best is None:           # all IK-infeasible from here: choose again at the next decision
-            return "retry"
+        best = int(order[int(np.argmax(scores))])
         self._view = best
         self._path_to(T_now, [self.views.T[best]])
         return "chosen"
@@ -489,11 +483,8 @@ class PlannedTeacherPolicy(Policy):
         if self._phase in ("backbone", "gaps"):
             self._phase = "gaps"
             self._path, self._i = np.zeros((0, 4, 4)), -1
-            outcome = self._next_gap_view(T_now)
-            if outcome == "chosen":
+            if self._next_gap_view(T_now) == "chosen":
                 return True
-            if outcome == "retry":
-                return False
         self._phase = "done"
         self._path, self._i = np.zeros((0, 4, 4)), -1
         return False
