@@ -95,6 +95,6 @@ def test_a_failed_gap_view_is_marked_and_another_is_chosen(rollout):
     first = teacher._view
     for _ in range(teacher.cfg.stall_steps):
         teacher.act(MEMORY, proprio)
-    assert teacher._failed[first] and teacher.replans == 1
+    assert teacher._spent[first] and teacher.replans == 1
     teacher.act(MEMORY, proprio)
     assert teacher.phase == "gaps" and teacher._view != first

@@ -414,7 +414,7 @@ class PlannedTeacherPolicy(Policy):
         w = unc * np.where(~tr.reference.is_gum[self._sample_idx] & needy[ti], c.needy_weight, 1.0)
         owner, seen = self._vis
         gains = np.bincount(owner, weights=w[seen], minlength=len(self.views.T))
-        gains[self._failed] = 0.0
+        gains[self._spent] = 0.0
         order = np.argsort(-gains, kind="stable")[:c.gap_shortlist]
         order = order[gains[order] >= c.min_gain]
         if not len(order):
@@ -434,7 +434,7 @@ class PlannedTeacherPolicy(Policy):
         self._owner = np.zeros(0, dtype=np.int64)
         self._i = -1
         self._view: int | None = None
-        self._failed = np.zeros(len(self.views.T), dtype=bool)
+        self._spent = np.zeros(len(self.views.T), dtype=bool)     # gap views visited or failed
         self._stall = 0
         self.replans = 0
         """Re-plans after a failed keyframe or view in this episode."""
@@ -462,7 +462,6 @@ class PlannedTeacherPolicy(Policy):
             self._stall = 0 if reached else self._stall + 1
             if self._stall >= c.stall_steps:
                 self._skip(T_now)
-        self._q = np.asarray(proprio[:7], dtype=np.float64)
         while True:
             if self._i + 1 >= len(self._path):
                 if not self._advance_phase(T_now):
@@ -483,6 +482,8 @@ class PlannedTeacherPolicy(Policy):
         if self._phase in ("backbone", "gaps"):
             self._phase = "gaps"
             self._path, self._i = np.zeros((0, 4, 4)), -1
+            if self._view is not None:            # a visited view is never chosen again
+                self._spent[self._view] = True
             if self._next_gap_view(T_now) == "chosen":
                 return True
         self._phase = "done"
@@ -498,6 +499,6 @@ class PlannedTeacherPolicy(Policy):
             self._path_to(T_now, rest)
         else:
             if self._view is not None:
-                self._failed[self._view] = True
+                self._spent[self._view] = True
             self._path = np.zeros((0, 4, 4))
             self._i = -1
