@@ -109,6 +109,12 @@ class PlannedTeacherConfig:
     gap_shortlist: int = param(24, lo=1, hi=1000, doc="gap views with the highest gains whose motion cost is scored")
     lookahead: int = param(12, lo=1, hi=200, doc="path poses searched ahead for the farthest one within one action")
     sample_stride: int = param(2, lo=1, hi=64, doc="every n-th reference sample is used for the gap-view gains")
+    wand_axis: tuple[float, float, float, float] = param(
+        (0.005, -0.07, -0.01, 0.01), lo=-0.5, hi=0.5, unit="m",
+        doc="scanner wand checked for jaw clearance: (y start, y end, z, radius) of its axis in the scanner "
+            "frame (the shipped URDF's scanner_wand cylinder, the part near the mouth)")
+    wand_margin: float = param(0.001, lo=0.0, hi=0.01, unit="m",
+                               doc="views and keyframes keep the wand this far from the jaw mesh")
     filter: ViewFilterConfig = param(default_factory=ViewFilterConfig,
                                      doc="workspace, field-of-view, depth and IK checks of views and keyframes")
 
@@ -298,6 +304,10 @@ class PlannedTeacherPolicy(Policy):
         self.tracker = tracker
         self.filter = ViewFilter(workspace, kinematics or Kinematics(), cfg.filter, T_world_base=T_world_base)
         self.T_world_jaw = np.asarray(T_world_jaw, dtype=np.float64)
+        Rw, tw = self.T_world_jaw[:3, :3], self.T_world_jaw[:3, 3]
+        self._scene = o3d.t.geometry.RaycastingScene()
+        self._scene.add_triangles(o3d.core.Tensor((jaw.vertices @ Rw.T + tw).astype(np.float32)),
+                                  o3d.core.Tensor(np.asarray(jaw.faces, dtype=np.uint32)))
         q0 = np.asarray(q_start, dtype=np.float64).reshape(7)
         T0 = self.filter.T_world_base @ self.filter.kinematics.fk(q0, "tcp")
         self.backbone = self._backbone(jaw, q0, T0)
@@ -305,9 +315,10 @@ class PlannedTeacherPolicy(Policy):
         self._T0 = T0
         self._backbone_path = _densify(T0, self.backbone, cfg.step_fill)
         views = candidate_views(jaw, self.T_world_jaw, tracker.reference, self.filter.tcp_offset, cfg)
-        self.views = views.subset(self.filter.geometric_ok(views.T, views.target))
-        """The gap-view candidates passing the geometric checks (unreachable ones fail by stalling)."""
-        self._sample_idx, self._vis = self._visibility(jaw)
+        self.views = views.subset(self.filter.geometric_ok(views.T, views.target) & self._clear(views.T))
+        """The gap-view candidates passing the geometric and wand-clearance checks (unreachable
+        ones fail by stalling)."""
+        self._sample_idx, self._vis = self._visibility()
         self.reset()
 
     # ------------------------------------------------------------------------- planning
@@ -359,7 +370,7 @@ class PlannedTeacherPolicy(Policy):
             for tl in tilts:
                 p, d = view(t, x, side, tl)
                 T = _pose(p, R if tl == tilt else _frame(d, R[:, 0]), c.working_distance, vf.tcp_offset)
-                if not vf.geometric_ok(T[None], p[None])[0]:
+                if not (vf.geometric_ok(T[None], p[None])[0] and self._clear(T)[0]):
                     continue
                 ok, q_sol = vf.ik(q, T)
                 if ok:
@@ -368,7 +379,19 @@ class PlannedTeacherPolicy(Policy):
                     break
         return kept
 
-    def _visibility(self, jaw: JawModel) -> tuple[np.ndarray, tuple[np.ndarray, np.ndarray]]:
+    def _clear(self, T_world_tcp: np.ndarray) -> np.ndarray:
+        """(n,) bool: the wand of each TCP pose (n, 4, 4) keeps ``wand_margin`` from the jaw mesh."""
+        T = np.asarray(T_world_tcp, dtype=np.float64).reshape(-1, 4, 4)
+        if not len(T):
+            return np.zeros(0, dtype=bool)
+        y0, y1, z, radius = self.cfg.wand_axis
+        ys = np.linspace(y0, y1, max(2, math.ceil(abs(y1 - y0) / 0.005) + 1))
+        R, o = self.filter.camera_frames(T)
+        pts = o[:, None, :] + ys[None, :, None] * R[:, None, :, 1] + z * R[:, None, :, 2]
+        d = self._scene.compute_distance(o3d.core.Tensor(pts.reshape(-1, 3).astype(np.float32))).numpy()
+        return np.all(d.reshape(len(T), -1) >= radius + self.cfg.wand_margin, axis=1)
+
+    def _visibility(self) -> tuple[np.ndarray, tuple[np.ndarray, np.ndarray]]:
         """(sample indices used (m,), (candidate (v,), position into the used samples (v,)) of
         every candidate–sample pair it sees): in the frustum, front-facing within
         ``max_incidence_deg`` and not occluded by the jaw mesh."""
@@ -376,10 +399,7 @@ class PlannedTeacherPolicy(Policy):
         ref = self.tracker.reference
         idx = np.arange(0, ref.size, c.sample_stride)
         pts, nrm = ref.points[idx], ref.normals[idx]
-        Rw, tw = self.T_world_jaw[:3, :3], self.T_world_jaw[:3, 3]
-        scene = o3d.t.geometry.RaycastingScene()
-        scene.add_triangles(o3d.core.Tensor((jaw.vertices @ Rw.T + tw).astype(np.float32)),
-                            o3d.core.Tensor(np.asarray(jaw.faces, dtype=np.uint32)))
+        scene = self._scene
         cos_max = math.cos(math.radians(c.max_incidence_deg))
         vis = []
         n = len(self.views.T)
