@@ -17,11 +17,11 @@ therefore has two parts:
    back at ``lingual_tilt_deg``. Along a pass the view direction turns with the arch; with small
    tilts from the crown axis it turns by ≈ π·sin(tilt) rather than π, so a pass costs ~40 steps,
    not ~80. Keyframes whose IK (chained from the start joints) fails are retried at smaller
-   tilts, then dropped.
+   tilts, then dropped; a keyframe whose wand would touch the jaw counts as infeasible.
 2. **Gap views** (re-planned from the true coverage state): candidate views
    (:func:`candidate_views`: occlusal, buccal, lingual, mesial and distal views of every tooth
    region at the working distance; kept when they pass the shared workspace / field-of-view /
-   depth checks; reachability is learnt in the episode: a view the arm stalls on is marked
+   depth checks and keep the scanner wand ``wand_margin`` clear of the jaw mesh; reachability is learnt in the episode: a view the arm stalls on is marked
    failed) each see
    a precomputed set of reference samples (ray-cast against the jaw mesh, front-facing within
    ``max_incidence_deg``). When the backbone is done, and again whenever a gap view is reached
