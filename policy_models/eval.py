@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import multiprocessing as mp
 import os
 import sys
@@ -39,6 +40,7 @@ from typing import Any
 import numpy as np
 
 from oralscan.drivers.config import ConfigError, to_dict
+from oralscan.runtime.clearance import ClearanceConfig
 from oralscan.runtime.policy import OnnxPolicy, Policy, PolicyError
 from oralscan.runtime.session import SessionConfig
 from oralscan.sim_twin.coverage import CoverageConfig
@@ -102,13 +104,15 @@ class EvalSettings:
     seed: int
     mujoco: bool
     reference_spacing: float
+    shield: bool = True
 
     def rollout_config(self, episode: int) -> RolloutConfig:
         """The rollout settings of episode ``episode``."""
         return RolloutConfig(session=SessionConfig(horizon=self.horizon),
                              coverage=CoverageConfig(tau_cov=self.tau_cov, gate="none"),
                              mujoco=self.mujoco, seed=self.seed + episode,
-                             reference_spacing=self.reference_spacing)
+                             reference_spacing=self.reference_spacing,
+                             shield=ClearanceConfig(enabled=self.shield))
 
 
 def parse_policy(text: str) -> tuple[str, str | None]:
@@ -260,6 +264,8 @@ def _row(r: EpisodeResult, task: dict[str, Any], npz: Path, mcap: Path | None) -
         "policy_ms_max": float(np.max(pt)) if len(pt) else 0.0,
         "sim_time_s": r.sim_time_s, "wall_time_s": r.wall_time_s, "ik_failures": r.ik_failures,
         "clamped_steps": r.clamped_steps, "invalid_actions": r.invalid_actions, "contacts": r.contacts,
+        "shield_events": r.shield_events,
+        "shield_min_clearance": r.shield_min_clearance if math.isfinite(r.shield_min_clearance) else None,
         "reconstruction_points": int(len(r.reconstruction)), "npz": str(npz),
         "mcap": None if mcap is None else str(mcap),
     }
@@ -277,7 +283,8 @@ def recompute_metrics(npz_path: str | Path, jaw: JawModel, reference_spacing: fl
 # ------------------------------------------------------------------------------------ reports
 def aggregate(rows: list[dict[str, Any]], labels: list[str]) -> dict[str, dict[str, Any]]:
     """Per policy: means of CD, Avg. Cov. (%), q_T^0.1 (%), AUC, executed steps; success and
-    termination counts; policy-time percentiles."""
+    termination counts; policy-time percentiles; robot–jaw contacts and clearance-shield hold
+    onsets summed over the episodes."""
     out = {}
     for label in labels:
         rs = [r for r in rows if r["policy"] == label]
@@ -294,6 +301,8 @@ def aggregate(rows: list[dict[str, Any]], labels: list[str]) -> dict[str, dict[s
             "policy_ms_p95": float(np.max([r["policy_ms_p95"] for r in rs])),
             "policy_ms_median": float(np.median([r["policy_ms_median"] for r in rs])),
             "wall_time_s": float(np.sum([r["wall_time_s"] for r in rs])),
+            "contacts": int(sum(r["contacts"] for r in rs)),
+            "shield_events": int(sum(r.get("shield_events", 0) for r in rs)),
         }
     return out
 
@@ -480,6 +489,8 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--out", type=Path, default=Path("eval_out"), help="report folder (default eval_out)")
     p.add_argument("--mcap", action="store_true", help="write one MCAP recording per episode")
     p.add_argument("--mujoco", action="store_true", help="drive the MuJoCo world instead of the kinematic arm")
+    p.add_argument("--no-shield", action="store_true",
+                   help="switch the clearance shield off (ablation: its cost in coverage and contacts)")
     p.add_argument("--reference-spacing", type=float, default=RolloutConfig().reference_spacing,
                    help="reference-surface sample spacing in m")
     p.add_argument("--quiet", action="store_true", help="no progress line")
@@ -497,7 +508,7 @@ def main(argv: list[str] | None = None) -> int:
             raise ValueError(f"--tau-cov = {args.tau_cov} m is out of range (0, 0.005]")
         settings = EvalSettings(horizon=args.horizon, tau_cov=args.tau_cov, jaws=args.jaws, arch=args.arch,
                                 episodes=args.episodes, seed=args.seed, mujoco=args.mujoco,
-                                reference_spacing=args.reference_spacing)
+                                reference_spacing=args.reference_spacing, shield=not args.no_shield)
         for text in args.policy:
             parse_policy(text)
         if args.mcap and (args.out / "mcap").exists():

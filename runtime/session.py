@@ -16,7 +16,9 @@ all drive the same object. One :meth:`ScanSession.step`:
    and the recorded capture pose; a frame the corrector says not to integrate is dropped (reason
    ``registration``; the corrector's state still advanced). Proprioception, the TCP and the
    targets stay kinematic;
-4. integrates the frame into the tri-state memory;
+4. integrates the frame into the tri-state memory, and refreshes the clearance shield's
+   distance field from it (:mod:`oralscan.runtime.clearance`; optional, :attr:`ScanSession.shield`),
+   so every loop that drives the session checks its motions against what the memory has seen;
 5. builds the proprioception from the *newest* joint state (the robot's state at decision time;
    in lockstep it equals the capture state);
 6. runs the policy; the raw action is clipped to ±``action_clip``, scaled by (0.01 m ×3,
@@ -49,6 +51,7 @@ from typing import Callable
 import numpy as np
 
 from oralscan.drivers.config import ConfigError, param
+from oralscan.runtime.clearance import ClearanceShield
 from oralscan.runtime.memory import MemoryConfig, TriStateMemory, UpdateStats
 from oralscan.runtime.observation import (OBS_SPEC, DepthFrame, build_proprio, check_depth,
                                           check_intrinsics)
@@ -216,12 +219,17 @@ class ScanSession:
         T_world_base: (4, 4) robot base in world.
         corrector: online pose correction (registration to the accumulated model), or None to
             integrate the kinematic pose; it is reset with the session.
+        shield: the clearance shield whose field follows the memory (refreshed after each
+            memory update, reset with the session), or None.
     """
 
     def __init__(self, policy: Policy, kinematics: ForwardKinematics, cfg: SessionConfig = SessionConfig(),
-                 T_world_base: np.ndarray = np.eye(4), corrector: PoseCorrector | None = None) -> None:
+                 T_world_base: np.ndarray = np.eye(4), corrector: PoseCorrector | None = None,
+                 shield: ClearanceShield | None = None) -> None:
         self.policy = policy
         self.corrector = corrector
+        self.shield = shield
+        """The clearance shield fed from the memory (None: no shield)."""
         self.kinematics = kinematics
         self.cfg = cfg
         self._resolver = CapturePoseResolver(kinematics, T_world_base)
@@ -259,6 +267,8 @@ class ScanSession:
         self.policy.reset()
         if self.corrector is not None:
             self.corrector.reset()
+        if self.shield is not None:
+            self.shield.reset(workspace)
         self._reset_counters()
 
     @property
@@ -371,6 +381,8 @@ class ScanSession:
         T_tcp = self.tcp_pose(now.q)
         proprio = build_proprio(now.q, now.dq, T_tcp, ws.centre_array)
         stats = self.memory.update(depth, K, T_cam)
+        if self.shield is not None:
+            self.shield.refresh(self.memory.states())
         t1 = time.perf_counter()
         raw = np.asarray(self.policy.act(self.memory.onehot(), proprio), dtype=np.float64)
         t2 = time.perf_counter()

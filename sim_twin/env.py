@@ -175,6 +175,7 @@ class ScanEnv:
         else:
             self.pose_errors = None
             self.session = ScanSession(_ZeroPolicy(), ro.kinematics, rc.session, ro.T_world_base)
+        self.session.shield = ro.shield   # the rollout's shield guards ro.arm from this memory
         self.gate = DecisionGate(rc.gate)
         self.history = JointStateHistory(JointHistoryConfig(max_gap=max(0.05, 2.0 * rc.tick)))
         self.noise = np.random.default_rng(int(self.rng.integers(2**31)) if noise_seed is None else int(noise_seed))

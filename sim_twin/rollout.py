@@ -38,6 +38,15 @@ never "reached", so the gate opens after ``max_wait`` as on the robot. ``mujoco 
 same joint-space line with the MuJoCo world's joint PD (1 kHz physics, gravity compensated) and
 records robot–jaw contacts; it is several times slower.
 
+The clearance shield (:mod:`oralscan.runtime.clearance`, ``shield``; on by default) checks each
+tick's step along the line before the arm takes it: the wand from the last setpoint to the next
+one extrapolated ``lookahead_s`` along its velocity, against the distance field the session
+refreshes from the memory at every decision. A held step leaves the arm at its last setpoint
+(at rest); the target is then not reached and the gate opens after ``max_wait``, as on the
+robot when the supervisor holds. Each hold onset is counted (``EpisodeResult.shield_events``)
+with its distance (``shield_min_clearance``). ``shield.enabled = false`` is the ablation
+(``oralscan-eval --no-shield``).
+
 Differences from the service (runtime ↔ drivers over the bus):
 
 - the frame is rendered at the decision instant: capture stamp = decision stamp, so the
@@ -46,7 +55,7 @@ Differences from the service (runtime ↔ drivers over the bus):
 - the motion toward a target is IK + joint-space interpolation instead of the 100 Hz DLS-IK
   step → ruckig → 1 kHz streamer chain; the safety supervisor (speed caps, limits, stale-data
   reactions) is not in the loop — targets are clamped to the workspace by the session, joints by
-  IK;
+  IK; the clearance shield is (the same object and rule the supervisor applies);
 - the policy runs in the same thread as everything else (the service runs it in a worker).
 """
 
@@ -62,6 +71,7 @@ import numpy as np
 
 from oralscan.drivers.config import ConfigError, param
 from oralscan.drivers.fr3 import limits as fr3
+from oralscan.runtime.clearance import ClearanceConfig, ClearanceShield, MotionShield
 from oralscan.runtime.kinematics import Kinematics
 from oralscan.runtime.observation import OBS_SPEC, DepthFrame
 from oralscan.runtime.policy import Policy
@@ -121,6 +131,8 @@ class RolloutConfig:
         (0.0, 30.0, -30.0, 60.0, -60.0, 90.0, -90.0, 120.0, -120.0, 150.0, -150.0, 180.0), lo=-360.0, hi=360.0,
         unit="deg", doc="start rolls tried in order (scanner x axis from world +x about the view axis)")
     mujoco: bool = param(False, doc="drive the MuJoCo world instead of the kinematic arm (slower)")
+    shield: ClearanceConfig = param(default_factory=ClearanceConfig,
+                                    doc="clearance shield on every step of the arm (enabled = false: ablation)")
     seed: int = param(0, lo=0, hi=2**31 - 1, doc="seed of the scanner noise")
     reference_spacing: float = param(0.0005, lo=0.0001, hi=0.005, unit="m", doc="reference-surface sample spacing")
 
@@ -171,6 +183,8 @@ class KinematicArm:
         self._rate = cfg.speed_fraction * fr3.DQ_MAX
         self.ik_failures = 0
         """Targets IK did not reach within tolerance (the arm went as far as IK got)."""
+        self.guard: MotionShield | None = None
+        """The clearance shield every step is checked by (None: unguarded)."""
         self.reset(np.asarray(DEFAULT_Q_SEED))
 
     def reset(self, q: np.ndarray) -> None:
@@ -182,6 +196,12 @@ class KinematicArm:
         self._elapsed = 0.0
         self._duration = 0.0
         self.ik_failures = 0
+        self._q_cmd = self._q.copy()
+        self._held = False
+        self.shield_events = 0
+        """Hold onsets (steps the shield refused after a step it let pass) since the reset."""
+        self.shield_min_clearance = math.inf
+        """m, the smallest clearance a held step would have had (inf: none held)."""
 
     @property
     def q(self) -> np.ndarray:
@@ -204,19 +224,34 @@ class KinematicArm:
             self.ik_failures += 1
             if _scaled_error(res.err) >= _scaled_error(self.kinematics.pose_error(self._q, T_base_target)):
                 goal = self._q.copy()       # IK got no closer than where the arm is: stay
-        self._from = self._q.copy()
+        self._from = self._q_cmd.copy()
         self._goal = goal
         self._elapsed = 0.0
         self._duration = float(np.max(np.abs(self._goal - self._from) / self._rate))
+        self._held = False
         return bool(res.ok)
 
     def _setpoint(self, dt: float) -> tuple[np.ndarray, np.ndarray]:
-        """Advance the joint-space line by ``dt`` s: (q (7,), dq (7,)) setpoint."""
-        self._elapsed += dt
-        if self._elapsed >= self._duration:
-            return self._goal.copy(), np.zeros(7)
-        w = self._elapsed / self._duration
-        return self._from + w * (self._goal - self._from), (self._goal - self._from) / self._duration
+        """Advance the joint-space line by ``dt`` s: (q (7,), dq (7,)) setpoint; the last setpoint
+        at rest when the shield holds the step."""
+        elapsed = self._elapsed + dt
+        if elapsed >= self._duration:
+            q, dq = self._goal.copy(), np.zeros(7)
+        else:
+            w = elapsed / self._duration
+            q, dq = self._from + w * (self._goal - self._from), (self._goal - self._from) / self._duration
+        if self.guard is not None and np.any(q != self._q_cmd):
+            verdict = self.guard.check(self._q_cmd, q, dq)
+            if not verdict.ok:
+                if not self._held:
+                    self.shield_events += 1
+                self._held = True
+                self.shield_min_clearance = min(self.shield_min_clearance, verdict.clearance)
+                return self._q_cmd.copy(), np.zeros(7)
+        self._held = False
+        self._elapsed = elapsed
+        self._q_cmd = q.copy()
+        return q, dq
 
     def advance(self, dt: float) -> None:
         """Move for ``dt`` s."""
@@ -286,6 +321,8 @@ class EpisodeResult:
         ik_failures: targets the arm could not reach exactly; clamped_steps: targets moved by
         the workspace clamp; invalid_actions: non-finite / misshaped actions; contacts:
         robot–jaw contact events (MuJoCo only); tau_cov: m; T_world_jaw: (4, 4).
+        shield_events: clearance-shield hold onsets; shield_min_clearance: m, the smallest
+        clearance a held step would have had (inf when none was held).
     """
 
     jaw_id: str
@@ -306,6 +343,8 @@ class EpisodeResult:
     contacts: int
     tau_cov: float
     T_world_jaw: np.ndarray = field(default_factory=lambda: np.eye(4))
+    shield_events: int = 0
+    shield_min_clearance: float = math.inf
 
     @property
     def executed_steps(self) -> int:
@@ -359,6 +398,11 @@ class LockstepRollout:
                                                cfg.arm, self.T_world_base)
         else:
             self.arm = KinematicArm(self.kinematics, cfg.arm, self.T_world_base)
+        self.shield: ClearanceShield | None = None
+        """The clearance shield on the arm's steps, fed by the session's memory (None: ablation)."""
+        if cfg.shield.enabled:
+            self.shield = ClearanceShield(cfg.workspace, cfg.shield)
+            self.arm.guard = MotionShield(self.shield, lambda q: self.T_world_base @ self.kinematics.fk(q, "scanner"))
         self.q_start, self.T_world_tcp_start = self._start_pose()
 
     def _start_pose(self) -> tuple[np.ndarray, np.ndarray]:
@@ -393,7 +437,7 @@ class LockstepRollout:
             seed: int | None = None) -> EpisodeResult:
         """One episode with ``policy`` from the start pose (module docstring); ``seed``
         overrides ``cfg.seed`` (the scanner noise)."""
-        session = ScanSession(policy, self.kinematics, self.cfg.session, self.T_world_base)
+        session = ScanSession(policy, self.kinematics, self.cfg.session, self.T_world_base, shield=self.shield)
         return self.run_session(session, policy_name, observer, seed)[0]
 
     def run_session(self, session: ScanSession, policy_name: str | None = None,
@@ -403,7 +447,8 @@ class LockstepRollout:
         here), from the start pose; what :meth:`run` does with its own plain session.
 
         Args:
-            session: the session (its policy decides; a corrector, if it has one, registers).
+            session: the session (its policy decides; a corrector, if it has one, registers);
+                one without a shield is given the rollout's (its memory feeds the arm's guard).
             policy_name: the name in the result (default: the policy's class name).
             observer: sees every tick and decision.
             seed: overrides ``cfg.seed`` (the scanner noise).
@@ -418,6 +463,8 @@ class LockstepRollout:
         cfg = self.cfg
         wall0 = time.perf_counter()
         kin, arm = self.kinematics, self.arm
+        if session.shield is None:
+            session.shield = self.shield
         gate = DecisionGate(cfg.gate)
         history = JointStateHistory(JointHistoryConfig(max_gap=max(0.05, 2.0 * cfg.tick)))
         rng = np.random.default_rng(cfg.seed if seed is None else int(seed))
@@ -488,4 +535,5 @@ class LockstepRollout:
             tcp_positions=np.asarray(tcp).reshape(-1, 3), policy_time_s=np.asarray(policy_s),
             sim_time_s=t * 1e-9, wall_time_s=time.perf_counter() - wall0, ik_failures=arm.ik_failures,
             clamped_steps=clamped, invalid_actions=session.invalid_actions, contacts=arm.contacts(),
-            tau_cov=cfg.coverage.tau_cov, T_world_jaw=self.T_world_jaw.copy()), anchor
+            tau_cov=cfg.coverage.tau_cov, T_world_jaw=self.T_world_jaw.copy(), shield_events=arm.shield_events,
+            shield_min_clearance=arm.shield_min_clearance), anchor
