@@ -323,7 +323,8 @@ class ShieldVerdict:
     motion from the channel that decided (capsule surface to obstacle centre; ceiling minus the
     radius when nothing is near). clearance_from / clearance_to: m, the same at the start and
     end pose. part: "head" or "shaft", where it is smallest ("" when clear). surface: "seen"
-    or "unknown" (the unknown band next to it). detail: text for the safety event.
+    or "unknown" (the unknown band next to it). limit: m, the configured clearance of that
+    channel. detail: text for the safety event.
     """
 
     ok: bool
@@ -332,6 +333,7 @@ class ShieldVerdict:
     clearance_to: float
     part: str = ""
     surface: str = "seen"
+    limit: float = 0.0
     detail: str = ""
 
 
@@ -432,7 +434,7 @@ class ClearanceShield:
         c = np.sqrt(np.maximum(np.minimum(seg.min(axis=(0, 1)), piece.min(axis=(0, 1))), 0.0)) - r   # (2,)
         margin = c - self._need
         if margin.min() >= 0.0:
-            return ShieldVerdict(True, float(c[0]), float(c_from[0]), float(c_to[0]))
+            return ShieldVerdict(True, float(c[0]), float(c_from[0]), float(c_to[0]), limit=self.cfg.clearance)
         closer = (margin < 0.0) & (c_to < c_from)        # falls short and comes closer: held
         ch = int(np.flatnonzero(closer)[0]) if closer.any() else int(np.argmin(margin))
         surface = ("seen", "unknown")[ch]
@@ -440,10 +442,10 @@ class ClearanceShield:
         what = "seen surface" if ch == 0 else "unknown space next to the seen surface"
         if not closer.any():
             return ShieldVerdict(True, float(c[ch]), float(c_from[ch]), float(c_to[ch]), part, surface,
-                                 f"wand {part} {c[ch] * 1e3:.2f} mm from the {what}, moving away")
+                                 float(self._need[ch]), f"wand {part} {c[ch] * 1e3:.2f} mm from the {what}, moving away")
         self.activations += 1
         return ShieldVerdict(False, float(c[ch]), float(c_from[ch]), float(c_to[ch]), part, surface,
-                             f"wand {part} would come {c[ch] * 1e3:.2f} mm from the {what} (clearance "
+                             float(self._need[ch]), f"wand {part} would come {c[ch] * 1e3:.2f} mm from the {what} (clearance "
                              f"{self._need[ch] * 1e3:.1f} mm; now {c_from[ch] * 1e3:.2f} mm): held")
 
 

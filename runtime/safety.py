@@ -56,12 +56,13 @@ from oralscan.drivers.config import ConfigError, load_toml, param
 from oralscan.drivers.fr3.limits import (DDDQ_MAX, DDQ_MAX, DQ_MAX, Q_MAX, Q_MIN, ScaledLimits,
                                          velocity_limits)
 from oralscan.drivers.fr3.otg import safe_acceleration
+from oralscan.runtime.clearance import ClearanceConfig, MotionShield
 from oralscan.runtime.state_machine import ScanState, ScanStateMachine
 from oralscan.runtime.workspace import WorkspaceConfig
 
 __all__ = [
     "JointSafetyConfig", "TcpSafetyConfig", "WorkspaceSafetyConfig", "StalenessConfig",
-    "ActionSafetyConfig", "BrakeConfig", "SafetyConfig", "DEFAULT_CONFIG_PATH",
+    "ActionSafetyConfig", "BrakeConfig", "ContactSafetyConfig", "SafetyConfig", "DEFAULT_CONFIG_PATH",
     "load_safety_config", "check_consistency",
     "Reaction", "Rule", "SafetyEvent", "ActionVerdict", "TargetVerdict", "WorkspaceFrame",
     "JointCommand", "ProposedCommand", "TickInputs", "TickDecision", "SafetyStatus",
@@ -204,6 +205,18 @@ class BrakeConfig:
 
 
 @dataclass(frozen=True)
+class ContactSafetyConfig:
+    """Contact with the patient (section ``safety.contact``)."""
+
+    force_threshold: float = param(
+        6.0, lo=0.5, hi=50.0, unit="N",
+        doc="an external force on the arm above this (|O_F_ext_hat_K| force part, from libfranka's "
+            "estimate on the FR3, from MuJoCo's contact forces on the twin) is scanner-patient "
+            "contact: FAULT. Far below libfranka's collision reflex thresholds, above the estimate's "
+            "noise and bias with the scanner's load set")
+
+
+@dataclass(frozen=True)
 class SafetyConfig:
     """Every safety number (TOML section ``[safety]``); see docs/safety.md for each rule."""
 
@@ -214,6 +227,9 @@ class SafetyConfig:
     staleness: StalenessConfig = param(default_factory=StalenessConfig, doc="input freshness")
     action: ActionSafetyConfig = param(default_factory=ActionSafetyConfig, doc="policy output")
     brake: BrakeConfig = param(default_factory=BrakeConfig, doc="stopper deceleration")
+    contact: ContactSafetyConfig = param(default_factory=ContactSafetyConfig, doc="contact force")
+    clearance: ClearanceConfig = param(default_factory=ClearanceConfig,
+                                       doc="clearance shield: the wand against the memory's surfaces")
 
 
 def load_safety_config(path: str | Path = DEFAULT_CONFIG_PATH, section: str = "safety") -> SafetyConfig:
@@ -282,6 +298,7 @@ class Rule(str, enum.Enum):
     DEPTH_STALE = "depth_stale"
     LIVELINESS_LOST = "liveliness_lost"
     CONTACT = "contact"
+    CLEARANCE = "clearance"
     FOREIGN_COMMAND = "foreign_command"
     ESTOP = "estop"
     EXTERNAL_FAULT = "external_fault"
@@ -308,13 +325,17 @@ class Rule(str, enum.Enum):
 @dataclass(frozen=True)
 class SafetyEvent:
     """One thing to record: ``rule`` became ``active`` (onset) or stopped (``active=False``),
-    with the ``reaction`` it caused, a human-readable ``detail`` and ``stamp_ns`` (int ns)."""
+    with the ``reaction`` it caused, a human-readable ``detail`` and ``stamp_ns`` (int ns);
+    ``value`` and ``limit`` (SI) where the rule measures one (clearance: the wand's clearance and
+    the configured one, m; contact: the external force and the threshold, N), else 0."""
 
     rule: Rule
     reaction: Reaction
     detail: str
     stamp_ns: int
     active: bool = True
+    value: float = 0.0
+    limit: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -378,7 +399,9 @@ class TickInputs:
     now_ns: this tick's time. joint_state_stamp_ns / depth_stamp_ns: when the latest joint
     state / depth frame arrived, None if never. q_meas, dq_meas: (7,) latest measured state.
     alive: liveliness per driver name. contact: the twin reports scanner–jaw contact.
-    estop: an e-stop message arrived. foreign_command: what the arm driver reported this tick
+    contact_force: N, the magnitude of the latest estimated external force on the arm (the force
+    part of ``ArmStatus.o_f_ext_hat_k``; the FR3's estimate, the twin's MuJoCo contact force),
+    None if none known. estop: an e-stop message arrived. foreign_command: what the arm driver reported this tick
     about another ``joint_command`` publisher (it follows one, or refused its commands), None if
     nothing. proposed: the follower's sample, None for "stand still".
     """
@@ -390,6 +413,7 @@ class TickInputs:
     depth_stamp_ns: int | None = None
     alive: Mapping[str, bool] = field(default_factory=dict)
     contact: bool = False
+    contact_force: float | None = None
     estop: bool = False
     foreign_command: str | None = None
     proposed: ProposedCommand | None = None
@@ -415,8 +439,11 @@ class TickDecision:
 
     @property
     def adopt_targets(self) -> bool:
-        """True only under PASS: otherwise keep the last safe target."""
-        return self.reaction is Reaction.PASS
+        """True under PASS, and under a HOLD whose only cause is ``clearance`` (the arm stands,
+        and the policy may choose another target, which is checked again); otherwise keep the
+        last safe target."""
+        return self.reaction is Reaction.PASS or (
+            self.reaction is Reaction.HOLD and set(self.reasons) == {Rule.CLEARANCE})
 
 
 @dataclass(frozen=True)
@@ -590,6 +617,11 @@ class Supervisor:
             outside the workspace (+ ``tcp_tolerance``) that moves the TCP no further out than
             the last command's TCP is accepted, so the arm can always come back (as for the
             joint margin band); None: every proposal outside is rejected.
+        shield: the clearance shield in joint space (its FK gives T_world_scanner at a q); every
+            proposal is checked from the last command to the proposal extrapolated along its
+            velocity, and one that would bring the wand below the clearance is held (rule
+            ``clearance``; it does not count toward ``command_rejected_repeatedly``). None, or
+            ``clearance.enabled`` false: no shield.
 
     Both stoppers' per-joint decelerations are also capped by the braking-curve-safe values of
     :func:`oralscan.drivers.fr3.otg.safe_acceleration` for the supervisor's position margin,
@@ -602,7 +634,8 @@ class Supervisor:
 
     def __init__(self, config: SafetyConfig, dt: float,
                  follower_acceleration: np.ndarray | None = None,
-                 tcp_position: Callable[[np.ndarray], np.ndarray] | None = None) -> None:
+                 tcp_position: Callable[[np.ndarray], np.ndarray] | None = None,
+                 shield: MotionShield | None = None) -> None:
         if not (isinstance(dt, (int, float)) and 1e-4 <= dt <= 0.1):
             raise ValueError(f"dt = {dt!r} s must be between 1e-4 and 0.1")
         self.config = config
@@ -623,6 +656,7 @@ class Supervisor:
                                DDDQ_MAX * b.brake_jerk_fraction)
         self._workspace: WorkspaceFrame | None = None
         self._tcp_position = tcp_position
+        self._shield = shield if config.clearance.enabled else None
         self._last: JointCommand | None = None
         self._t0: int | None = None
         self._seen_alive: set[str] = set()
@@ -631,6 +665,7 @@ class Supervisor:
         self._latch_level = Reaction.PASS
         self._rejections = 0
         self._reaction = Reaction.PASS
+        self._measured: dict[Rule, tuple[float, float]] = {}   # this tick's (value, limit) per rule
 
     # -- pure checks (any thread) ---------------------------------------------------------
 
@@ -749,6 +784,7 @@ class Supervisor:
         now = int(inputs.now_ns)
         if self._t0 is None:
             self._t0 = now
+        self._measured = {}
         active = self._watch_inputs(inputs, now)
         q_meas = _vec(inputs.q_meas, 7)
         command: JointCommand | None = None
@@ -768,7 +804,7 @@ class Supervisor:
         elif max(level, self._latch_level) is Reaction.PASS and inputs.proposed is not None:
             rejected = self._check_proposal(inputs.proposed)
             if rejected:
-                self._rejections += 1
+                self._rejections += any(rule is not Rule.CLEARANCE for rule, _ in rejected)
                 for rule, detail in rejected:
                     active.setdefault(rule, (Reaction.HOLD, detail))
                 if self._rejections >= self.config.joint.reject_fault_ticks:
@@ -806,6 +842,13 @@ class Supervisor:
             active[Rule.ESTOP] = (Reaction.BRAKE, "e-stop message received")
         if inputs.contact:
             active[Rule.CONTACT] = (Reaction.FAULT, "scanner-jaw contact reported")
+        force = inputs.contact_force
+        if force is not None and not (isinstance(force, (int, float, np.floating)) and math.isfinite(force)):
+            active[Rule.CONTACT] = (Reaction.FAULT, f"external force {force!r} is not a finite number (N)")
+        elif force is not None and force > self.config.contact.force_threshold:
+            self._measured[Rule.CONTACT] = (float(force), self.config.contact.force_threshold)
+            active[Rule.CONTACT] = (Reaction.FAULT, f"external force {float(force):.1f} N above the contact "
+                                                    f"threshold {self.config.contact.force_threshold} N")
         if inputs.foreign_command:
             active[Rule.FOREIGN_COMMAND] = (Reaction.FAULT, str(inputs.foreign_command))
         alive = inputs.alive if isinstance(inputs.alive, Mapping) else {}
@@ -865,6 +908,11 @@ class Supervisor:
                 if hit and not self._comes_back(pos):
                     out.append((Rule.TCP_WORKSPACE, hit[1] + " and moves further out"
                                 if self._tcp_position is not None else hit[1]))
+        if self._shield is not None and not out:
+            verdict = self._shield.check(self._last.q, q, dq)
+            if not verdict.ok:
+                self._measured[Rule.CLEARANCE] = (verdict.clearance, verdict.limit)
+                out.append((Rule.CLEARANCE, verdict.detail))
         return out
 
     def _comes_back(self, pos: np.ndarray) -> bool:
@@ -936,7 +984,7 @@ class Supervisor:
         for rule, (reaction, detail) in active.items():
             before = self._active.get(rule)
             if before is None or before[0] < reaction:
-                events.append(SafetyEvent(rule, reaction, detail, now))
+                events.append(SafetyEvent(rule, reaction, detail, now, True, *self._measured.get(rule, (0.0, 0.0))))
         for rule in self._active.keys() - active.keys():
             latched = self._latched is not None and self._latched.rule is rule
             events.append(SafetyEvent(rule, Reaction.PASS,

@@ -46,6 +46,7 @@ import zenoh
 from oralscan.drivers import bus, protocol
 from oralscan.drivers.protocol import Keys, ProtocolError
 from oralscan.drivers.transforms import so3_exp, so3_log
+from oralscan.runtime.clearance import ClearanceShield, MotionShield
 from oralscan.runtime.kinematics import Kinematics
 from oralscan.runtime.observation import DepthFrame
 from oralscan.runtime.policy import Policy
@@ -79,7 +80,7 @@ _RULE_CODES = {
     Rule.TARGET_D_OUT: 5, Rule.JOINT_STATE_STALE: 6, Rule.JOINT_STATE_LOST: 6,
     Rule.JOINT_STATE_INVALID: 6, Rule.DEPTH_STALE: 7, Rule.LIVELINESS_LOST: 8,
     Rule.ACTION_NONFINITE: 9, Rule.ACTION_RANGE: 9, Rule.TARGET_INVALID: 9, Rule.CONTACT: 10,
-    Rule.ESTOP: 11, Rule.EXTERNAL_FAULT: 12, Rule.FOREIGN_COMMAND: 14,
+    Rule.ESTOP: 11, Rule.EXTERNAL_FAULT: 12, Rule.FOREIGN_COMMAND: 14, Rule.CLEARANCE: 15,
 }
 RETRACT_ROTATION_WEIGHT = 0.01
 """m per rad: a retract's IK weighs 1 rad of orientation error like 1 cm of position error."""
@@ -252,14 +253,20 @@ class RuntimeService:
         self.T_base_world = np.linalg.inv(self.T_world_base)
         self.dt = 1.0 / cfg.control.rate_hz
         self.trajectory = TrajectoryGenerator(cfg.trajectory)
+        # the clearance shield: its field follows the session's memory (worker thread), the
+        # supervisor checks every proposal against it (control loop)
+        self.shield = (ClearanceShield(cfg.workspace, cfg.safety.clearance) if cfg.safety.clearance.enabled
+                       else None)
         self.supervisor = Supervisor(cfg.safety, self.dt,
                                      follower_acceleration=self.trajectory.follower.ddq_max,
-                                     tcp_position=lambda q: kinematics.fk(q, "tcp")[:3, 3])
+                                     tcp_position=lambda q: kinematics.fk(q, "tcp")[:3, 3],
+                                     shield=None if self.shield is None else MotionShield(
+                                         self.shield, lambda q: self.T_world_base @ kinematics.fk(q, "scanner")))
         self.setpoint = _LeashedSetpoint(kinematics, cfg.safety.tcp, self.dt,
                                          cfg.control.ik_damping, cfg.control.ik_max_step,
                                          cfg.trajectory.position_margin)
         corrector = PoseCorrector(cfg.registration) if cfg.registration.enabled else None
-        self.session = ScanSession(policy, kinematics, cfg.session, self.T_world_base, corrector)
+        self.session = ScanSession(policy, kinematics, cfg.session, self.T_world_base, corrector, self.shield)
         self.gate = DecisionGate(cfg.gate)
         self.history = JointStateHistory(cfg.history)
         self.workspace: WorkspaceConfig = cfg.workspace
@@ -293,6 +300,7 @@ class RuntimeService:
         self._joint_recv_ns: int | None = None
         self._estop = False
         self._contact = False
+        self._contact_force: float | None = None   # N, |force| of the arm's latest external wrench
         self._foreign: str | None = None       # the last report of another joint_command publisher
         self._foreign_until_ns = 0             # ... which stays an input until then (ns)
         self._arm_foreign_seen: int | None = None  # the driver's commands_foreign when first seen
@@ -626,10 +634,12 @@ class RuntimeService:
         if got is not None:
             self._seen["arm"], rec = got
             try:
-                foreign = self._foreign_command(rec.decode())
+                status = rec.decode()
+                foreign = self._foreign_command(status)
             except ProtocolError:
                 self._rejected += 1
             else:
+                self._contact_force = float(np.linalg.norm(np.asarray(status.o_f_ext_hat_k, dtype=np.float64)[:3]))
                 if foreign is not None:
                     self._foreign, self._foreign_until_ns = foreign, rec.recv_ns + _FOREIGN_HOLD_NS
 
@@ -731,7 +741,7 @@ class RuntimeService:
             now_ns=now, joint_state_stamp_ns=self._joint_recv_ns, q_meas=self._q_meas,
             dq_meas=self._dq_meas,
             depth_stamp_ns=self._last_depth_recv_ns(),
-            alive=alive, contact=self._contact, estop=self._estop,
+            alive=alive, contact=self._contact, contact_force=self._contact_force, estop=self._estop,
             foreign_command=self._foreign if now < self._foreign_until_ns else None, proposed=proposed))
         self._contact = False
         cmd = decision.command
@@ -779,7 +789,7 @@ class RuntimeService:
         msg = protocol.make(protocol.SAFETY_EVENT, header=protocol.header(ev.stamp_ns, "world"),
                             rule=_RULE_CODES.get(ev.rule, 0), rule_name=ev.rule.value,
                             reaction=_REACTION_CODES[ev.reaction] if ev.active else 0,
-                            detail=ev.detail[:1000])
+                            detail=ev.detail[:1000], value=ev.value, limit=ev.limit)
         self._publish("safety", msg, ev.stamp_ns)
 
     def _record_tf(self, now: int) -> None:

@@ -6,7 +6,10 @@ runs: ``FR3Driver(session, MujocoRobot(world))``.
 
 - Every read (``readOnce`` during a motion, ``read_once`` otherwise) advances the world by one
   libfranka period (1 ms, ``round(1 ms / world timestep)`` physics steps) and returns the state:
-  ``q``, ``dq`` and ``tau_J`` (the drive torques) of the world, ``time_ns`` = simulation time.
+  ``q``, ``dq`` and ``tau_J`` (the drive torques) of the world, ``time_ns`` = simulation time,
+  and libfranka's external-force estimate from the world's robot–jaw contact forces
+  (:meth:`~oralscan.sim_twin.world.World.external_wrench`: ``O_F_ext_hat_K``, ``K_F_ext_hat_K``,
+  ``tau_ext_hat_filtered``), so the driver's ``ArmStatus`` carries contact as the FR3's does.
   With ``realtime=True`` each read first waits for the next 1 ms tick of the wall clock, as the
   robot's packets pace a real driver; with ``realtime=False`` the world runs as fast as the
   caller loops.
@@ -73,3 +76,6 @@ class MujocoRobot(SimulatedRobot):
 
     def _command(self, q: np.ndarray, dq: np.ndarray) -> None:
         self.world.set_target(q, dq)
+
+    def _external(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        return self.world.external_wrench()

@@ -245,6 +245,38 @@ class World:
         T[:3, 3] = self.data.xpos[bid]
         return T
 
+    def external_wrench(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """What the jaw exerts on the robot now, in libfranka's terms (the twin's stand-in for
+        the FR3's external-force estimate).
+
+        Returns:
+            (tau_ext (7,) N m, the joint torques J_c(q)ᵀ F summed over robot–jaw contacts;
+            O_F_ext_hat_K (6,), the summed force (N) and its torque (N m) about the flange
+            origin, in world = base axes; K_F_ext_hat_K (6,), the same in flange axes).
+            Zeros when nothing touches.
+        """
+        d, m = self.data, self.model
+        tau, wrench = np.zeros(7), np.zeros(6)
+        if d.ncon:
+            g1, g2 = d.contact.geom1[:d.ncon], d.contact.geom2[:d.ncon]
+            jaw1, jaw2 = self._is_jaw_geom[g1], self._is_jaw_geom[g2]
+            flange = self.T_world_frame("fr3_flange")[:3, 3]
+            f6 = np.zeros(6)
+            jacp = np.zeros((3, m.nv))
+            for i in np.flatnonzero(jaw1 ^ jaw2):
+                mujoco.mj_contactForce(m, d, int(i), f6)
+                # the contact force in the contact frame (normal first) acts on geom2 along +normal
+                F = d.contact.frame[i].reshape(3, 3).T @ f6[:3]
+                robot = g1[i] if jaw2[i] else g2[i]
+                F_robot = F if robot == g2[i] else -F
+                p = d.contact.pos[i]
+                wrench[:3] += F_robot
+                wrench[3:] += np.cross(p - flange, F_robot)
+                mujoco.mj_jac(m, d, jacp, None, p, int(m.geom_bodyid[robot]))
+                tau += jacp[:, self._vadr].T @ F_robot
+        R = self.T_world_frame("fr3_flange")[:3, :3]
+        return tau, wrench, np.concatenate([R.T @ wrench[:3], R.T @ wrench[3:]])
+
     def contacts(self) -> list[ContactEvent]:
         """Robot–jaw contact events since the last call (oldest first); clears the buffer."""
         events = list(self._events)

@@ -143,6 +143,16 @@ def _check_command(q: np.ndarray, dq: np.ndarray) -> None:
                             f"FR3 velocity limits {fr3.DQ_MAX.tolist()}")
 
 
+def _floats(state: Any, name: str, n: int) -> np.ndarray:
+    """``state.name`` as (n,) finite float64 for ``ArmStatus`` (zeros before the first state). A
+    non-finite estimate, which the codec would refuse, is sent as 1e9: the runtime's contact rule
+    then fires instead of the status going missing (fail-safe)."""
+    if state is None:
+        return np.zeros(n)
+    v = np.asarray(getattr(state, name), dtype=np.float64).reshape(n)
+    return np.where(np.isfinite(v), v, 1e9)
+
+
 class FR3Driver:
     """The FR3 driver on one Zenoh session (see the module docstring).
 
@@ -223,7 +233,9 @@ class FR3Driver:
                                           if st is not None else 0.0),
             commands_received=self._stats.commands_received,
             commands_rejected=self._stats.commands_rejected,
-            commands_foreign=self._stats.commands_foreign, commander=self._commander or "")
+            commands_foreign=self._stats.commands_foreign, commander=self._commander or "",
+            tau_j=_floats(st, "tau_J", 7), tau_ext_hat_filtered=_floats(st, "tau_ext_hat_filtered", 7),
+            o_f_ext_hat_k=_floats(st, "O_F_ext_hat_K", 6), k_f_ext_hat_k=_floats(st, "K_F_ext_hat_K", 6))
 
     def start(self) -> None:
         """Run :meth:`run` in a thread of its own (``oralscan-fr3-control``)."""

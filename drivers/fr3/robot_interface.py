@@ -49,7 +49,7 @@ import enum
 import importlib
 import threading
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any, Protocol, Sequence
 
 import numpy as np
@@ -97,6 +97,10 @@ class RobotState:
         robot_mode: the robot's mode.
         current_errors: names of the libfranka error flags that are set now.
         control_command_success_rate: fraction (0..1) of the last 100 commands that arrived.
+        tau_ext_hat_filtered: (7,) N m estimated external joint torques (filtered).
+        O_F_ext_hat_K: (6,) estimated external wrench (force N, torque N m) acting on the
+            stiffness frame K, expressed in the base frame O.
+        K_F_ext_hat_K: (6,) the same wrench expressed in K.
     """
 
     q: np.ndarray
@@ -107,6 +111,9 @@ class RobotState:
     robot_mode: RobotMode
     current_errors: tuple[str, ...]
     control_command_success_rate: float
+    tau_ext_hat_filtered: np.ndarray = field(default_factory=lambda: np.zeros(7))
+    O_F_ext_hat_K: np.ndarray = field(default_factory=lambda: np.zeros(6))
+    K_F_ext_hat_K: np.ndarray = field(default_factory=lambda: np.zeros(6))
 
 
 class RobotError(RuntimeError):
@@ -280,7 +287,10 @@ class PylibfrankaRobot:
             time_ns=int(round(float(state.time.to_sec()) * 1e9)),
             robot_mode=_MODE_BY_NAME.get(getattr(state.robot_mode, "name", ""), RobotMode.OTHER),
             current_errors=parse_errors(str(state.current_errors)),
-            control_command_success_rate=float(state.control_command_success_rate))
+            control_command_success_rate=float(state.control_command_success_rate),
+            tau_ext_hat_filtered=np.array(state.tau_ext_hat_filtered, dtype=float),
+            O_F_ext_hat_K=np.array(state.O_F_ext_hat_K, dtype=float),
+            K_F_ext_hat_K=np.array(state.K_F_ext_hat_K, dtype=float))
 
     def _call(self, what: str, fn, *args) -> Any:
         try:
@@ -458,6 +468,11 @@ class SimulatedRobot(abc.ABC):
     def _command(self, q: np.ndarray, dq: np.ndarray) -> None:
         """Drive the arm toward ``q`` (7,) rad moving at ``dq`` (7,) rad/s."""
 
+    def _external(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``(tau_ext_hat_filtered (7,) N m, O_F_ext_hat_K (6,), K_F_ext_hat_K (6,))`` now: what
+        acts on the arm from outside (none unless a subclass's arm can be touched)."""
+        return np.zeros(7), np.zeros(6), np.zeros(6)
+
     # -- fault injection ------------------------------------------------------------------
     def inject_reflex(self, errors: Sequence[str] = ("joint_reflex",)) -> None:
         """The next read raises a reflex (``RobotControlError``) naming ``errors``."""
@@ -500,9 +515,11 @@ class SimulatedRobot(abc.ABC):
     def _state(self) -> RobotState:
         q, dq, tau, t = self._measure()
         rate = sum(self._sent) / len(self._sent) if self._sent else 1.0
+        tau_ext, f_o, f_k = self._external()
         return RobotState(q=q, q_d=(q.copy() if self._q_d is None else self._q_d.copy()), dq=dq,
                           tau_J=tau, time_ns=t, robot_mode=self._mode,
-                          current_errors=self._errors, control_command_success_rate=rate)
+                          current_errors=self._errors, control_command_success_rate=rate,
+                          tau_ext_hat_filtered=tau_ext, O_F_ext_hat_K=f_o, K_F_ext_hat_K=f_k)
 
     def _raise_pending(self) -> None:
         err, self._pending = self._pending, None

@@ -19,3 +19,11 @@ uint64 commands_received
 uint64 commands_rejected
 uint64 commands_foreign         # of the rejected: sent by another publisher than the commander
 string commander                # Zenoh source id ("<zid>/<eid>") of the publisher followed; "" before the first command
+
+# Contact sensing (libfranka RobotState, lower-case names). O: robot base frame, K: stiffness
+# frame (the flange unless set otherwise). Wrench = (Fx, Fy, Fz) N, (Mx, My, Mz) N m, acting on
+# the robot. The twin fills them from MuJoCo's robot-jaw contact forces.
+float64[7] tau_j                # measured link-side joint torques, N m (RobotState.tau_J)
+float64[7] tau_ext_hat_filtered # estimated external joint torques, N m (RobotState.tau_ext_hat_filtered)
+float64[6] o_f_ext_hat_k        # estimated external wrench on K, in O (RobotState.O_F_ext_hat_K)
+float64[6] k_f_ext_hat_k        # the same wrench in K (RobotState.K_F_ext_hat_K)

@@ -16,6 +16,7 @@ uint8 RULE_ESTOP=11
 uint8 RULE_DRIVER_FAULT=12
 uint8 RULE_PROTOCOL=13          # malformed bus message
 uint8 RULE_FOREIGN_COMMAND=14   # another publisher on joint_command (reported by the arm driver)
+uint8 RULE_CLEARANCE=15         # the clearance shield held a motion (value: clearance m, limit: the configured one)
 
 uint8 REACTION_NONE=0
 uint8 REACTION_HOLD=1
