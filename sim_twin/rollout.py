@@ -31,7 +31,8 @@ The arm (``mujoco = false``, the default) is **kinematic**: a new target is solv
 (:meth:`Kinematics.solve_ik`, from the current joints, joint limits respected, ``ik_max_iters``
 iterations) and the arm moves to the solution along a straight joint-space line at
 ``speed_fraction`` of the FR3 velocity limits (dq is that constant rate while moving and 0 after
-arrival). When IK does not converge (an unreachable target, e.g. at a joint limit) the arm moves
+arrival), slowed where libfranka's position-dependent limits near a joint limit are lower
+(``VELOCITY_HEADROOM`` of them). When IK does not converge (an unreachable target, e.g. at a joint limit) the arm moves
 as far as IK gets: to IK's last iterate if that is closer to the target than the current pose
 (position over 0.01 m plus rotation over 0.04 rad), otherwise it stays. An unreachable target is
 never "reached", so the gate opens after ``max_wait`` as on the robot. ``mujoco = true`` tracks the
@@ -85,10 +86,19 @@ from oralscan.sim_twin.metrics import EpisodeMetrics, episode_metrics, is_succes
 from oralscan.sim_twin.scanner import SimScanner, SimScannerConfig
 
 __all__ = ["ArmConfig", "RolloutConfig", "RolloutError", "KinematicArm", "MujocoArm", "RolloutObserver",
-           "EpisodeResult", "LockstepRollout", "HistoryPrefill", "T_world_jaw_for", "DEFAULT_Q_SEED"]
+           "EpisodeResult", "LockstepRollout", "HistoryPrefill", "T_world_jaw_for", "DEFAULT_Q_SEED",
+           "VELOCITY_HEADROOM", "VELOCITY_LOOKAHEAD_S"]
 
 DEFAULT_Q_SEED = (0.0, -0.3, 0.0, -2.2, 0.0, 2.0, 0.785)
 """rad, the twin world's rest configuration: the IK seed of the start pose."""
+
+
+VELOCITY_HEADROOM = 0.8
+"""The lockstep line slows to at most this fraction of libfranka's position-dependent velocity
+limits at its setpoint and ``VELOCITY_LOOKAHEAD_S`` ahead of it (near a joint limit they fall
+below ``speed_fraction`` × DQ_MAX; the MuJoCo arm's PD lags and overshoots the setpoint's speed)."""
+VELOCITY_LOOKAHEAD_S = 0.05
+"""s, how far ahead along the line those limits are also looked up."""
 
 
 class RolloutError(RuntimeError):
@@ -234,12 +244,18 @@ class KinematicArm:
     def _setpoint(self, dt: float) -> tuple[np.ndarray, np.ndarray]:
         """Advance the joint-space line by ``dt`` s: (q (7,), dq (7,)) setpoint; the last setpoint
         at rest when the shield holds the step."""
-        elapsed = self._elapsed + dt
+        rate = (self._goal - self._from) / self._duration if self._duration > 0.0 else np.zeros(7)
+        ahead = np.clip(np.stack([self._q_cmd, self._q_cmd + VELOCITY_LOOKAHEAD_S * rate]), fr3.Q_MIN, fr3.Q_MAX)
+        lo, hi = fr3.velocity_limits(ahead)
+        room = VELOCITY_HEADROOM * np.where(rate > 0.0, hi.min(axis=0), -lo.max(axis=0))
+        moving = np.abs(rate) > 1e-12
+        slow = float(min(1.0, np.min(room[moving] / np.abs(rate[moving])))) if moving.any() else 1.0
+        elapsed = self._elapsed + dt * max(slow, 0.0)
         if elapsed >= self._duration:
             q, dq = self._goal.copy(), np.zeros(7)
         else:
             w = elapsed / self._duration
-            q, dq = self._from + w * (self._goal - self._from), (self._goal - self._from) / self._duration
+            q, dq = self._from + w * (self._goal - self._from), rate * max(slow, 0.0)
         if self.guard is not None and np.any(q != self._q_cmd):
             verdict = self.guard.check(self._q_cmd, q, dq)
             if not verdict.ok:
