@@ -31,8 +31,9 @@ The arm (``mujoco = false``, the default) is **kinematic**: a new target is solv
 (:meth:`Kinematics.solve_ik`, from the current joints, joint limits respected, ``ik_max_iters``
 iterations) and the arm moves to the solution along a straight joint-space line at
 ``speed_fraction`` of the FR3 velocity limits (dq is that constant rate while moving and 0 after
-arrival), slowed where libfranka's position-dependent limits near a joint limit are lower
-(``VELOCITY_HEADROOM`` of them). When IK does not converge (an unreachable target, e.g. at a joint limit) the arm moves
+arrival); with ``arm.velocity_curve`` it is slowed where libfranka's position-dependent limits
+near a joint limit are lower (to ``VELOCITY_HEADROOM`` of them; off by default, the arm the
+published evaluations used). When IK does not converge (an unreachable target, e.g. at a joint limit) the arm moves
 as far as IK gets: to IK's last iterate if that is closer to the target than the current pose
 (position over 0.01 m plus rotation over 0.04 rad), otherwise it stays. An unreachable target is
 never "reached", so the gate opens after ``max_wait`` as on the robot. ``mujoco = true`` tracks the
@@ -113,6 +114,9 @@ class ArmConfig:
     ik_max_iters: int = param(100, lo=1, hi=10_000, doc="DLS iterations per new target")
     ik_tol_pos: float = param(1e-4, lo=1e-6, hi=0.01, unit="m", doc="IK position tolerance")
     ik_tol_rot: float = param(1e-3, lo=1e-6, hi=0.1, unit="rad", doc="IK rotation tolerance")
+    velocity_curve: bool = param(
+        False, doc="slow the line to VELOCITY_HEADROOM of libfranka's position-dependent velocity limits "
+                   "near joint limits (off: the evaluation's historical arm, which can exceed them there)")
 
 
 def _coverage_none() -> CoverageConfig:
@@ -241,21 +245,29 @@ class KinematicArm:
         self._held = False
         return bool(res.ok)
 
+    def _slowdown(self, rate: np.ndarray) -> float:
+        """The fraction (0..1] of the line's joint rate (7,) rad/s that stays within
+        VELOCITY_HEADROOM of the position-dependent velocity limits at the setpoint and
+        VELOCITY_LOOKAHEAD_S ahead of it."""
+        moving = np.abs(rate) > 1e-12
+        if not moving.any():
+            return 1.0
+        ahead = np.clip(np.stack([self._q_cmd, self._q_cmd + VELOCITY_LOOKAHEAD_S * rate]), fr3.Q_MIN, fr3.Q_MAX)
+        lo, hi = fr3.velocity_limits(ahead)
+        room = VELOCITY_HEADROOM * np.where(rate > 0.0, hi.min(axis=0), -lo.max(axis=0))
+        return float(np.clip(np.min(room[moving] / np.abs(rate[moving])), 0.0, 1.0))
+
     def _setpoint(self, dt: float) -> tuple[np.ndarray, np.ndarray]:
         """Advance the joint-space line by ``dt`` s: (q (7,), dq (7,)) setpoint; the last setpoint
         at rest when the shield holds the step."""
         rate = (self._goal - self._from) / self._duration if self._duration > 0.0 else np.zeros(7)
-        ahead = np.clip(np.stack([self._q_cmd, self._q_cmd + VELOCITY_LOOKAHEAD_S * rate]), fr3.Q_MIN, fr3.Q_MAX)
-        lo, hi = fr3.velocity_limits(ahead)
-        room = VELOCITY_HEADROOM * np.where(rate > 0.0, hi.min(axis=0), -lo.max(axis=0))
-        moving = np.abs(rate) > 1e-12
-        slow = float(min(1.0, np.min(room[moving] / np.abs(rate[moving])))) if moving.any() else 1.0
-        elapsed = self._elapsed + dt * max(slow, 0.0)
+        slow = self._slowdown(rate) if self.cfg.velocity_curve else 1.0
+        elapsed = self._elapsed + dt * slow
         if elapsed >= self._duration:
             q, dq = self._goal.copy(), np.zeros(7)
         else:
             w = elapsed / self._duration
-            q, dq = self._from + w * (self._goal - self._from), rate * max(slow, 0.0)
+            q, dq = self._from + w * (self._goal - self._from), rate * slow
         if self.guard is not None and np.any(q != self._q_cmd):
             verdict = self.guard.check(self._q_cmd, q, dq)
             if not verdict.ok:

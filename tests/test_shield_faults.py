@@ -1,11 +1,10 @@
 """Fault policies against the jaw in the MuJoCo twin (lockstep): with the clearance shield the
 wand never touches the jaw, without it the same policy does. A policy that drives straight into
 the jaw, one that grazes along it, one that leads with the wand's tip into space the scanner
-has not seen, and random actions; every tick's joint state is checked against the FR3 limits."""
+has not seen, and random actions; every tick's joint state is checked against the FR3 limits
+(the lockstep arm keeps libfranka's position-dependent velocity limits: ``arm.velocity_curve``)."""
 
 from __future__ import annotations
-
-from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -15,7 +14,7 @@ from oralscan.runtime.clearance import ClearanceConfig
 from oralscan.runtime.policy import Policy
 from oralscan.runtime.session import SessionConfig
 from oralscan.sim_twin.jaws import HELD_OUT_SEEDS, generate_jaw
-from oralscan.sim_twin.rollout import LockstepRollout, RolloutConfig
+from oralscan.sim_twin.rollout import ArmConfig, LockstepRollout, RolloutConfig
 
 
 class ConstantPolicy(Policy):
@@ -63,7 +62,7 @@ class LimitChecker:
 
 
 def _rollout(seed: int, horizon: int, shield: bool) -> LockstepRollout:
-    cfg = RolloutConfig(session=SessionConfig(horizon=horizon), mujoco=True,
+    cfg = RolloutConfig(session=SessionConfig(horizon=horizon), mujoco=True, arm=ArmConfig(velocity_curve=True),
                         shield=ClearanceConfig(enabled=shield))
     return LockstepRollout(generate_jaw(seed, "lower"), cfg)
 
