@@ -201,7 +201,14 @@ class ClearanceField:
         self.origin = workspace.grid_origin + 0.5 * self.voxel     # centre of voxel (0, 0, 0), m
         self.cap = cfg.band_voxels * self.voxel
         """m, the fields' ceiling: a value equal to it means "at least this far"."""
+        if min(self.shape) < 2:
+            raise ConfigError(f"workspace.grid_shape = {self.shape} must have at least 2 voxels along each axis")
         self._hi = np.asarray(self.shape, dtype=np.float64) - 1.0
+        self._i0_max = np.asarray(self.shape, dtype=np.intp) - 2
+        nx, ny, nz = self.shape
+        self._strides = np.array([ny * nz, nz, 1], dtype=np.intp)
+        self._corner_offsets = np.array([dx * ny * nz + dy * nz + dz for dx in (0, 1) for dy in (0, 1)
+                                         for dz in (0, 1)], dtype=np.intp)
         self.reset()
 
     def reset(self) -> None:
@@ -296,22 +303,18 @@ class ClearanceField:
         centres' box by ``e`` reads ``sqrt(e² + f(clamped)²)``. Values inside the grid are
         capped at :attr:`cap`; off the grid the bound may exceed it.
         """
-        dist = self._dist
         u = (np.asarray(points, dtype=np.float64) - self.origin) * (1.0 / self.voxel)
         uc = np.clip(u, 0.0, self._hi)
-        e2 = np.einsum("ij,ij->i", u - uc, u - uc)[:, None] * (self.voxel * self.voxel)
-        i0 = np.clip(uc.astype(np.intp), 0, np.maximum(self._hi.astype(np.intp) - 1, 0))
-        w = uc - i0
-        x, y, z = i0[:, 0], i0[:, 1], i0[:, 2]
-        wx, wy, wz = w[:, 0:1], w[:, 1:2], w[:, 2:3]
-        x1 = np.minimum(x + 1, self.shape[0] - 1)
-        y1 = np.minimum(y + 1, self.shape[1] - 1)
-        z1 = np.minimum(z + 1, self.shape[2] - 1)
-        c00 = dist[x, y, z] * (1 - wx) + dist[x1, y, z] * wx
-        c10 = dist[x, y1, z] * (1 - wx) + dist[x1, y1, z] * wx
-        c01 = dist[x, y, z1] * (1 - wx) + dist[x1, y, z1] * wx
-        c11 = dist[x, y1, z1] * (1 - wx) + dist[x1, y1, z1] * wx
-        f = (c00 * (1 - wy) + c10 * wy) * (1 - wz) + (c01 * (1 - wy) + c11 * wy) * wz
+        off = u - uc
+        e2 = np.einsum("ij,ij->i", off, off)[:, None] * (self.voxel * self.voxel)
+        i0 = np.minimum(uc.astype(np.intp), self._i0_max)               # corner (0, 0, 0) of the cell
+        w = uc - i0                                                      # (N, 3) in [0, 1]
+        wx = np.stack([1.0 - w[:, 0], w[:, 0]], axis=1)
+        wy = np.stack([1.0 - w[:, 1], w[:, 1]], axis=1)
+        wz = np.stack([1.0 - w[:, 2], w[:, 2]], axis=1)
+        W = (wx[:, :, None, None] * wy[:, None, :, None] * wz[:, None, None, :]).reshape(-1, 8)
+        corners = (i0 @ self._strides)[:, None] + self._corner_offsets   # (N, 8) flat indices
+        f = np.einsum("nk,nkc->nc", W, self._dist.reshape(-1, 2)[corners])
         return np.sqrt(e2 + f * f)
 
 
