@@ -136,7 +136,8 @@ class WandGeometry:
 
 def _band_edt_sq(seeds: np.ndarray, b: int) -> np.ndarray:
     """Squared distances (voxels²) from every voxel of a box to the nearest True of ``seeds``
-    (3-D bool), exact up to ``b`` voxels; anything farther reads ``(b + 1)²``.
+    (bool, (..., nx, ny, nz): leading axes are independent channels), exact up to ``b``
+    voxels; anything farther reads ``(b + 1)²``.
 
     Separable: along x, then y, then z, each pass ``g(i) = min_{|k| <= b} g(i + k) + k²``.
     Exact within the band because a nearest seed within ``b`` voxels is within ``b`` along
@@ -145,13 +146,13 @@ def _band_edt_sq(seeds: np.ndarray, b: int) -> np.ndarray:
     cap = np.float32((b + 1) ** 2)
     g = np.where(seeds, np.float32(0.0), cap)
     tmp = np.empty_like(g)
-    for axis in range(3):
+    for axis in range(g.ndim - 3, g.ndim):
         n = g.shape[axis]
         out = g.copy()
         for k in range(1, min(b, n - 1) + 1):
             kk = np.float32(k * k)
-            hi = [slice(None)] * 3
-            lo = [slice(None)] * 3
+            hi = [slice(None)] * g.ndim
+            lo = [slice(None)] * g.ndim
             hi[axis], lo[axis] = slice(k, None), slice(None, n - k)
             hi, lo = tuple(hi), tuple(lo)
             t = tmp[lo]
@@ -263,27 +264,21 @@ class ClearanceField:
         if box is None:
             return 0
         self._occupied = occ
-        total = 0
-        layers = [new_occ[box]]
+        grown = np.zeros((2, *self.shape), dtype=bool)
+        grown[0][box] = new_occ[box]
         if k:
-            layers.append(_dilate6(occ[box], k) & (states[box] == _UNKNOWN) & ~self._obstacles[1][box])
-        for ch, grown in enumerate(layers):
-            new = np.zeros(self.shape, dtype=bool)
-            new[box] = grown
-            n_new = int(np.count_nonzero(grown))
-            if n_new == 0:
-                continue
-            self._obstacles[ch][box] |= grown
-            b = self.cfg.band_voxels
-            sub = self._box(new, b)
-            sq = self._sq[ch][sub]
-            np.minimum(sq, _band_edt_sq(new[sub], b), out=sq)
-            # distances only ever decrease during a scan: a reader on another thread that sees
-            # part of this write sees each voxel before or after it
-            self._dist[sub + (ch,)] = np.sqrt(sq) * np.float32(self.voxel)
-            self.n_obstacles[ch] += n_new
-            total += n_new
-        return total
+            grown[1][box] = _dilate6(occ[box], k) & (states[box] == _UNKNOWN) & ~self._obstacles[1][box]
+        counts = [int(np.count_nonzero(grown[0][box])), int(np.count_nonzero(grown[1][box]))]
+        self._obstacles[:, box[0], box[1], box[2]] |= grown[:, box[0], box[1], box[2]]
+        b = self.cfg.band_voxels
+        sub = self._box(grown[0] | grown[1], b)
+        sq = self._sq[:, sub[0], sub[1], sub[2]]
+        np.minimum(sq, _band_edt_sq(grown[:, sub[0], sub[1], sub[2]], b), out=sq)
+        # distances only ever decrease during a scan: a reader on another thread that sees part
+        # of this write sees each voxel before or after it
+        self._dist[sub] = np.moveaxis(np.sqrt(sq), 0, -1) * np.float32(self.voxel)
+        self.n_obstacles = [self.n_obstacles[0] + counts[0], self.n_obstacles[1] + counts[1]]
+        return counts[0] + counts[1]
 
     def _box(self, mask: np.ndarray, grow: int) -> tuple[slice, slice, slice] | None:
         """The bounding box of ``mask`` (3-D bool) grown by ``grow`` voxels, clipped to the grid."""
@@ -368,6 +363,9 @@ class ClearanceShield:
         self._part = np.asarray(parts)
         self._gap2 = (np.sum(np.diff(self._points_h[:, :3], axis=0) ** 2, axis=1) / 4.0)[:, None]  # (N-1, 1)
         self._need = np.array([cfg.clearance, cfg.unknown_clearance])
+        coarse = np.unique(np.r_[np.arange(0, len(parts), 4), len(parts) - 1])
+        self._coarse_h = self._points_h[coarse]
+        self._coarse_gap2 = (np.sum(np.diff(self._coarse_h[:, :3], axis=0) ** 2, axis=1) / 4.0)[:, None]
         self.activations = 0
         """Motions held since the last :meth:`reset`."""
 
@@ -411,30 +409,45 @@ class ClearanceShield:
         c = self._pose_clearance(self.field.lookup(self._axis(T_world_scanner)))
         return float(c[0]), float(c[1])
 
+    def _motion(self, pts_h: np.ndarray, gap2: np.ndarray, T_from: np.ndarray, T_to: np.ndarray):
+        """Bounds for check points ``pts_h`` (N, 4) with axis gaps² ``gap2`` (N-1, 1) moving from
+        ``T_from`` to ``T_to``: (c_from (2,), c_to (2,), c along the motion (2,), d_from (N, 2),
+        d_to (N, 2)), m."""
+        A = pts_h @ np.asarray(T_from, dtype=np.float64)[:3].T
+        B = pts_h @ np.asarray(T_to, dtype=np.float64)[:3].T
+        n = len(A)
+        step = B - A
+        length = np.sqrt(np.einsum("ij,ij->i", step, step))
+        cuts = max(1, math.ceil(float(length.max()) / self.cfg.sample_spacing))
+        if cuts == 1:
+            P = np.vstack([A, B])
+        else:
+            P = (A + np.linspace(0.0, 1.0, cuts + 1)[:, None, None] * step).reshape(-1, 3)
+        d = self.field.lookup(P).reshape(cuts + 1, n, 2)
+        seg = np.minimum(d[:, :-1], d[:, 1:]) ** 2 - gap2               # (cuts+1, N-1, 2) along the axis
+        piece = np.minimum(d[:-1], d[1:]) ** 2 - ((length / (2.0 * cuts)) ** 2)[:, None]   # along the paths
+        r = self.wand.radius
+        c_from = np.sqrt(np.maximum(seg[0].min(axis=0), 0.0)) - r
+        c_to = np.sqrt(np.maximum(seg[-1].min(axis=0), 0.0)) - r
+        c = np.sqrt(np.maximum(np.minimum(seg.min(axis=(0, 1)), piece.min(axis=(0, 1))), 0.0)) - r
+        return c_from, c_to, c, d[0], d[-1]
+
     def check_motion(self, T_from: np.ndarray, T_to: np.ndarray) -> ShieldVerdict:
         """Check the wand moving from ``T_from`` to ``T_to`` ((4, 4) T_world_scanner, m).
 
         Each check point's path is taken as the straight segment between its two positions,
         cut into pieces no longer than ``sample_spacing`` (the wand at the cuts is checked like
         a pose); a piece of length ``s`` between field values ``d_1, d_2`` is bounded by
-        ``sqrt(min(d_1, d_2)² − s²/4)``.
+        ``sqrt(min(d_1, d_2)² − s²/4)``. Coarse to fine: every fourth check point first (the
+        same bound over their wider gaps is looser, never wrong); only a motion that this does
+        not clear is checked at every point.
 
         Returns the verdict (module docstring); a held motion counts one activation.
         """
-        n = len(self._part)
-        A, B = self._axis(T_from), self._axis(T_to)
-        step = B - A
-        length = np.sqrt(np.einsum("ij,ij->i", step, step))
-        cuts = max(1, math.ceil(float(length.max()) / self.cfg.sample_spacing))
-        t = np.linspace(0.0, 1.0, cuts + 1)[:, None, None]
-        d = self.field.lookup((A + t * step).reshape(-1, 3)).reshape(cuts + 1, n, 2)
-        da, db = d[0], d[-1]
-        seg = np.minimum(d[:, :-1], d[:, 1:]) ** 2 - self._gap2           # (cuts+1, N-1, 2) along the axis
-        piece = np.minimum(d[:-1], d[1:]) ** 2 - ((length / (2.0 * cuts)) ** 2)[:, None]   # along the paths
-        r = self.wand.radius
-        c_from = np.sqrt(np.maximum(seg[0].min(axis=0), 0.0)) - r
-        c_to = np.sqrt(np.maximum(seg[-1].min(axis=0), 0.0)) - r
-        c = np.sqrt(np.maximum(np.minimum(seg.min(axis=(0, 1)), piece.min(axis=(0, 1))), 0.0)) - r   # (2,)
+        c_from, c_to, c, _, _ = self._motion(self._coarse_h, self._coarse_gap2, T_from, T_to)
+        if (c - self._need).min() >= 0.0:
+            return ShieldVerdict(True, float(c[0]), float(c_from[0]), float(c_to[0]), limit=self.cfg.clearance)
+        c_from, c_to, c, da, db = self._motion(self._points_h, self._gap2, T_from, T_to)
         margin = c - self._need
         if margin.min() >= 0.0:
             return ShieldVerdict(True, float(c[0]), float(c_from[0]), float(c_to[0]), limit=self.cfg.clearance)
