@@ -444,6 +444,9 @@ class ClearanceShield:
 
         Returns the verdict (module docstring); a held motion counts one activation.
         """
+        if not any(self.field.n_obstacles):          # nothing seen yet (a scan's approach)
+            cap = self.field.cap - self.wand.radius
+            return ShieldVerdict(True, cap, cap, cap, limit=self.cfg.clearance)
         c_from, c_to, c, _, _ = self._motion(self._coarse_h, self._coarse_gap2, T_from, T_to)
         if (c - self._need).min() >= 0.0:
             return ShieldVerdict(True, float(c[0]), float(c_from[0]), float(c_to[0]), limit=self.cfg.clearance)
@@ -481,7 +484,11 @@ class MotionShield:
         self.scanner_pose = scanner_pose
 
     def check(self, q_from: np.ndarray, q_to: np.ndarray, dq_to: np.ndarray | None = None) -> ShieldVerdict:
-        """The verdict for commanding ``q_to`` (7,) rad at ``dq_to`` (7,) rad/s after ``q_from``."""
+        """The verdict for commanding ``q_to`` (7,) rad at ``dq_to`` (7,) rad/s after ``q_from``
+        (no forward kinematics while the field holds no obstacle)."""
+        if not any(self.shield.field.n_obstacles):
+            cap = self.shield.field.cap - self.shield.wand.radius
+            return ShieldVerdict(True, cap, cap, cap, limit=self.shield.cfg.clearance)
         q_end = np.asarray(q_to, dtype=np.float64)
         if dq_to is not None and self.shield.cfg.lookahead_s > 0.0:
             q_end = q_end + self.shield.cfg.lookahead_s * np.asarray(dq_to, dtype=np.float64)
