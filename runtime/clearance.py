@@ -483,13 +483,18 @@ class MotionShield:
         self.shield = shield
         self.scanner_pose = scanner_pose
 
-    def check(self, q_from: np.ndarray, q_to: np.ndarray, dq_to: np.ndarray | None = None) -> ShieldVerdict:
+    def check(self, q_from: np.ndarray, q_to: np.ndarray, dq_to: np.ndarray | None = None,
+              lookahead_s: float | None = None) -> ShieldVerdict:
         """The verdict for commanding ``q_to`` (7,) rad at ``dq_to`` (7,) rad/s after ``q_from``
-        (no forward kinematics while the field holds no obstacle)."""
+        (no forward kinematics while the field holds no obstacle); ``lookahead_s`` overrides
+        the configured extrapolation (a caller that knows where the motion stops, e.g. the end
+        of the lockstep arm's line, passes the time left to it when that is shorter)."""
         if not any(self.shield.field.n_obstacles):
             cap = self.shield.field.cap - self.shield.wand.radius
             return ShieldVerdict(True, cap, cap, cap, limit=self.shield.cfg.clearance)
         q_end = np.asarray(q_to, dtype=np.float64)
-        if dq_to is not None and self.shield.cfg.lookahead_s > 0.0:
-            q_end = q_end + self.shield.cfg.lookahead_s * np.asarray(dq_to, dtype=np.float64)
+        ahead = self.shield.cfg.lookahead_s if lookahead_s is None else min(float(lookahead_s),
+                                                                           self.shield.cfg.lookahead_s)
+        if dq_to is not None and ahead > 0.0:
+            q_end = q_end + ahead * np.asarray(dq_to, dtype=np.float64)
         return self.shield.check_motion(self.scanner_pose(q_from), self.scanner_pose(q_end))

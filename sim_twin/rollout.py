@@ -42,7 +42,7 @@ records robot–jaw contacts; it is several times slower.
 
 The clearance shield (:mod:`oralscan.runtime.clearance`, ``shield``; on by default) checks each
 tick's step along the line before the arm takes it: the wand from the last setpoint to the next
-one extrapolated ``lookahead_s`` along its velocity, against the distance field the session
+one extrapolated ``lookahead_s`` along its velocity (no further than the line's goal), against the distance field the session
 refreshes from the memory at every decision. A held step leaves the arm at its last setpoint
 (at rest); the target is then not reached and the gate opens after ``max_wait``, as on the
 robot when the supervisor holds. Each hold onset is counted (``EpisodeResult.shield_events``)
@@ -269,7 +269,11 @@ class KinematicArm:
             w = elapsed / self._duration
             q, dq = self._from + w * (self._goal - self._from), rate * slow
         if self.guard is not None and np.any(q != self._q_cmd):
-            verdict = self.guard.check(self._q_cmd, q, dq)
+            # the setpoint never passes the line's goal: extrapolate no further than that
+            rate_now = np.abs(dq) > 1e-12
+            left = (float(np.max(np.abs(self._goal - q)[rate_now] / np.abs(dq)[rate_now]))
+                    if rate_now.any() else 0.0)
+            verdict = self.guard.check(self._q_cmd, q, dq, lookahead_s=left)
             if not verdict.ok:
                 if not self._held:
                     self.shield_events += 1
