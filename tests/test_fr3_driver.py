@@ -354,7 +354,8 @@ def _pylibfranka_like_module(written):
     def state(t, mode, errors=()):
         return SimpleNamespace(q=list(Q0), q_d=list(Q0), dq=[0.0] * 7, tau_J=[1.5] * 7, time=Duration(t),
                                robot_mode=SimpleNamespace(name=mode), current_errors=Errors(errors),
-                               control_command_success_rate=0.97)
+                               control_command_success_rate=0.97, tau_ext_hat_filtered=[0.25] * 7,
+                               O_F_ext_hat_K=[0.0, 0.0, 2.0, 0.0, 0.0, 0.1], K_F_ext_hat_K=[2.0, 0.0, 0.0, 0.1, 0.0, 0.0])
 
     class JointPositions:
         def __init__(self, q):
@@ -400,6 +401,8 @@ def test_pylibfranka_adapter_converts_states_commands_and_exceptions():
     state, period = control.readOnce()
     assert state.robot_mode == RobotMode.MOVE and state.time_ns == 12_345_000_000 and period == 1e-3
     assert state.control_command_success_rate == pytest.approx(0.97)
+    assert state.O_F_ext_hat_K.shape == (6,) and state.O_F_ext_hat_K[2] == 2.0     # contact sensing
+    assert state.K_F_ext_hat_K[0] == 2.0 and np.all(state.tau_ext_hat_filtered == 0.25)
     control.writeOnce(np.full(7, 1.5), motion_finished=True)
     assert written[-1].q == [1.5] * 7 and written[-1].motion_finished
     with pytest.raises(RobotControlError) as exc:
