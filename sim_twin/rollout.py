@@ -31,12 +31,23 @@ The arm (``mujoco = false``, the default) is **kinematic**: a new target is solv
 (:meth:`Kinematics.solve_ik`, from the current joints, joint limits respected, ``ik_max_iters``
 iterations) and the arm moves to the solution along a straight joint-space line at
 ``speed_fraction`` of the FR3 velocity limits (dq is that constant rate while moving and 0 after
-arrival). When IK does not converge (an unreachable target, e.g. at a joint limit) the arm moves
+arrival); with ``arm.velocity_curve`` it is slowed where libfranka's position-dependent limits
+near a joint limit are lower (to ``VELOCITY_HEADROOM`` of them; off by default, the arm the
+published evaluations used). When IK does not converge (an unreachable target, e.g. at a joint limit) the arm moves
 as far as IK gets: to IK's last iterate if that is closer to the target than the current pose
 (position over 0.01 m plus rotation over 0.04 rad), otherwise it stays. An unreachable target is
 never "reached", so the gate opens after ``max_wait`` as on the robot. ``mujoco = true`` tracks the
 same joint-space line with the MuJoCo world's joint PD (1 kHz physics, gravity compensated) and
 records robot–jaw contacts; it is several times slower.
+
+The clearance shield (:mod:`oralscan.runtime.clearance`, ``shield``; on by default) checks each
+tick's step along the line before the arm takes it: the wand from the last setpoint to the next
+one extrapolated ``lookahead_s`` along its velocity (no further than the line's goal), against the distance field the session
+refreshes from the memory at every decision. A held step leaves the arm at its last setpoint
+(at rest); the target is then not reached and the gate opens after ``max_wait``, as on the
+robot when the supervisor holds. Each hold onset is counted (``EpisodeResult.shield_events``)
+with its distance (``shield_min_clearance``). ``shield.enabled = false`` is the ablation
+(``oralscan-eval --no-shield``).
 
 Differences from the service (runtime ↔ drivers over the bus):
 
@@ -46,7 +57,7 @@ Differences from the service (runtime ↔ drivers over the bus):
 - the motion toward a target is IK + joint-space interpolation instead of the 100 Hz DLS-IK
   step → ruckig → 1 kHz streamer chain; the safety supervisor (speed caps, limits, stale-data
   reactions) is not in the loop — targets are clamped to the workspace by the session, joints by
-  IK;
+  IK; the clearance shield is (the same object and rule the supervisor applies);
 - the policy runs in the same thread as everything else (the service runs it in a worker).
 """
 
@@ -62,6 +73,7 @@ import numpy as np
 
 from oralscan.drivers.config import ConfigError, param
 from oralscan.drivers.fr3 import limits as fr3
+from oralscan.runtime.clearance import ClearanceConfig, ClearanceShield, MotionShield
 from oralscan.runtime.kinematics import Kinematics
 from oralscan.runtime.observation import OBS_SPEC, DepthFrame
 from oralscan.runtime.policy import Policy
@@ -75,10 +87,19 @@ from oralscan.sim_twin.metrics import EpisodeMetrics, episode_metrics, is_succes
 from oralscan.sim_twin.scanner import SimScanner, SimScannerConfig
 
 __all__ = ["ArmConfig", "RolloutConfig", "RolloutError", "KinematicArm", "MujocoArm", "RolloutObserver",
-           "EpisodeResult", "LockstepRollout", "HistoryPrefill", "T_world_jaw_for", "DEFAULT_Q_SEED"]
+           "EpisodeResult", "LockstepRollout", "HistoryPrefill", "T_world_jaw_for", "DEFAULT_Q_SEED",
+           "VELOCITY_HEADROOM", "VELOCITY_LOOKAHEAD_S"]
 
 DEFAULT_Q_SEED = (0.0, -0.3, 0.0, -2.2, 0.0, 2.0, 0.785)
 """rad, the twin world's rest configuration: the IK seed of the start pose."""
+
+
+VELOCITY_HEADROOM = 0.8
+"""The lockstep line slows to at most this fraction of libfranka's position-dependent velocity
+limits at its setpoint and ``VELOCITY_LOOKAHEAD_S`` ahead of it (near a joint limit they fall
+below ``speed_fraction`` × DQ_MAX; the MuJoCo arm's PD lags and overshoots the setpoint's speed)."""
+VELOCITY_LOOKAHEAD_S = 0.05
+"""s, how far ahead along the line those limits are also looked up."""
 
 
 class RolloutError(RuntimeError):
@@ -93,6 +114,9 @@ class ArmConfig:
     ik_max_iters: int = param(100, lo=1, hi=10_000, doc="DLS iterations per new target")
     ik_tol_pos: float = param(1e-4, lo=1e-6, hi=0.01, unit="m", doc="IK position tolerance")
     ik_tol_rot: float = param(1e-3, lo=1e-6, hi=0.1, unit="rad", doc="IK rotation tolerance")
+    velocity_curve: bool = param(
+        False, doc="slow the line to VELOCITY_HEADROOM of libfranka's position-dependent velocity limits "
+                   "near joint limits (off: the evaluation's historical arm, which can exceed them there)")
 
 
 def _coverage_none() -> CoverageConfig:
@@ -121,6 +145,8 @@ class RolloutConfig:
         (0.0, 30.0, -30.0, 60.0, -60.0, 90.0, -90.0, 120.0, -120.0, 150.0, -150.0, 180.0), lo=-360.0, hi=360.0,
         unit="deg", doc="start rolls tried in order (scanner x axis from world +x about the view axis)")
     mujoco: bool = param(False, doc="drive the MuJoCo world instead of the kinematic arm (slower)")
+    shield: ClearanceConfig = param(default_factory=ClearanceConfig,
+                                    doc="clearance shield on every step of the arm (enabled = false: ablation)")
     seed: int = param(0, lo=0, hi=2**31 - 1, doc="seed of the scanner noise")
     reference_spacing: float = param(0.0005, lo=0.0001, hi=0.005, unit="m", doc="reference-surface sample spacing")
 
@@ -171,6 +197,8 @@ class KinematicArm:
         self._rate = cfg.speed_fraction * fr3.DQ_MAX
         self.ik_failures = 0
         """Targets IK did not reach within tolerance (the arm went as far as IK got)."""
+        self.guard: MotionShield | None = None
+        """The clearance shield every step is checked by (None: unguarded)."""
         self.reset(np.asarray(DEFAULT_Q_SEED))
 
     def reset(self, q: np.ndarray) -> None:
@@ -182,6 +210,12 @@ class KinematicArm:
         self._elapsed = 0.0
         self._duration = 0.0
         self.ik_failures = 0
+        self._q_cmd = self._q.copy()
+        self._held = False
+        self.shield_events = 0
+        """Hold onsets (steps the shield refused after a step it let pass) since the reset."""
+        self.shield_min_clearance = math.inf
+        """m, the smallest clearance a held step would have had (inf: none held)."""
 
     @property
     def q(self) -> np.ndarray:
@@ -204,19 +238,52 @@ class KinematicArm:
             self.ik_failures += 1
             if _scaled_error(res.err) >= _scaled_error(self.kinematics.pose_error(self._q, T_base_target)):
                 goal = self._q.copy()       # IK got no closer than where the arm is: stay
-        self._from = self._q.copy()
+        self._from = self._q_cmd.copy()
         self._goal = goal
         self._elapsed = 0.0
         self._duration = float(np.max(np.abs(self._goal - self._from) / self._rate))
+        self._held = False
         return bool(res.ok)
 
+    def _slowdown(self, rate: np.ndarray) -> float:
+        """The fraction (0..1] of the line's joint rate (7,) rad/s that stays within
+        VELOCITY_HEADROOM of the position-dependent velocity limits at the setpoint and
+        VELOCITY_LOOKAHEAD_S ahead of it."""
+        moving = np.abs(rate) > 1e-12
+        if not moving.any():
+            return 1.0
+        ahead = np.clip(np.stack([self._q_cmd, self._q_cmd + VELOCITY_LOOKAHEAD_S * rate]), fr3.Q_MIN, fr3.Q_MAX)
+        lo, hi = fr3.velocity_limits(ahead)
+        room = VELOCITY_HEADROOM * np.where(rate > 0.0, hi.min(axis=0), -lo.max(axis=0))
+        return float(np.clip(np.min(room[moving] / np.abs(rate[moving])), 0.0, 1.0))
+
     def _setpoint(self, dt: float) -> tuple[np.ndarray, np.ndarray]:
-        """Advance the joint-space line by ``dt`` s: (q (7,), dq (7,)) setpoint."""
-        self._elapsed += dt
-        if self._elapsed >= self._duration:
-            return self._goal.copy(), np.zeros(7)
-        w = self._elapsed / self._duration
-        return self._from + w * (self._goal - self._from), (self._goal - self._from) / self._duration
+        """Advance the joint-space line by ``dt`` s: (q (7,), dq (7,)) setpoint; the last setpoint
+        at rest when the shield holds the step."""
+        rate = (self._goal - self._from) / self._duration if self._duration > 0.0 else np.zeros(7)
+        slow = self._slowdown(rate) if self.cfg.velocity_curve else 1.0
+        elapsed = self._elapsed + dt * slow
+        if elapsed >= self._duration:
+            q, dq = self._goal.copy(), np.zeros(7)
+        else:
+            w = elapsed / self._duration
+            q, dq = self._from + w * (self._goal - self._from), rate * slow
+        if self.guard is not None and np.any(q != self._q_cmd):
+            # the setpoint never passes the line's goal: extrapolate no further than that
+            rate_now = np.abs(dq) > 1e-12
+            left = (float(np.max(np.abs(self._goal - q)[rate_now] / np.abs(dq)[rate_now]))
+                    if rate_now.any() else 0.0)
+            verdict = self.guard.check(self._q_cmd, q, dq, lookahead_s=left)
+            if not verdict.ok:
+                if not self._held:
+                    self.shield_events += 1
+                self._held = True
+                self.shield_min_clearance = min(self.shield_min_clearance, verdict.clearance)
+                return self._q_cmd.copy(), np.zeros(7)
+        self._held = False
+        self._elapsed = elapsed
+        self._q_cmd = q.copy()
+        return q, dq
 
     def advance(self, dt: float) -> None:
         """Move for ``dt`` s."""
@@ -286,6 +353,8 @@ class EpisodeResult:
         ik_failures: targets the arm could not reach exactly; clamped_steps: targets moved by
         the workspace clamp; invalid_actions: non-finite / misshaped actions; contacts:
         robot–jaw contact events (MuJoCo only); tau_cov: m; T_world_jaw: (4, 4).
+        shield_events: clearance-shield hold onsets; shield_min_clearance: m, the smallest
+        clearance a held step would have had (inf when none was held).
     """
 
     jaw_id: str
@@ -306,6 +375,8 @@ class EpisodeResult:
     contacts: int
     tau_cov: float
     T_world_jaw: np.ndarray = field(default_factory=lambda: np.eye(4))
+    shield_events: int = 0
+    shield_min_clearance: float = math.inf
 
     @property
     def executed_steps(self) -> int:
@@ -360,6 +431,11 @@ class LockstepRollout:
                                                cfg.arm, self.T_world_base)
         else:
             self.arm = KinematicArm(self.kinematics, cfg.arm, self.T_world_base)
+        self.shield: ClearanceShield | None = None
+        """The clearance shield on the arm's steps, fed by the session's memory (None: ablation)."""
+        if cfg.shield.enabled:
+            self.shield = ClearanceShield(cfg.workspace, cfg.shield)
+            self.arm.guard = MotionShield(self.shield, lambda q: self.T_world_base @ self.kinematics.fk(q, "scanner"))
         self.q_start, self.T_world_tcp_start = self._start_pose()
 
     def _start_pose(self) -> tuple[np.ndarray, np.ndarray]:
@@ -394,7 +470,7 @@ class LockstepRollout:
             seed: int | None = None) -> EpisodeResult:
         """One episode with ``policy`` from the start pose (module docstring); ``seed``
         overrides ``cfg.seed`` (the scanner noise)."""
-        session = ScanSession(policy, self.kinematics, self.cfg.session, self.T_world_base)
+        session = ScanSession(policy, self.kinematics, self.cfg.session, self.T_world_base, shield=self.shield)
         return self.run_session(session, policy_name, observer, seed)[0]
 
     def run_session(self, session: ScanSession, policy_name: str | None = None,
@@ -404,7 +480,8 @@ class LockstepRollout:
         here), from the start pose; what :meth:`run` does with its own plain session.
 
         Args:
-            session: the session (its policy decides; a corrector, if it has one, registers).
+            session: the session (its policy decides; a corrector, if it has one, registers);
+                one without a shield is given the rollout's (its memory feeds the arm's guard).
             policy_name: the name in the result (default: the policy's class name).
             observer: sees every tick and decision.
             seed: overrides ``cfg.seed`` (the scanner noise).
@@ -419,6 +496,8 @@ class LockstepRollout:
         cfg = self.cfg
         wall0 = time.perf_counter()
         kin, arm = self.kinematics, self.arm
+        if session.shield is None:
+            session.shield = self.shield
         gate = DecisionGate(cfg.gate)
         history = JointStateHistory(JointHistoryConfig(max_gap=max(0.05, 2.0 * cfg.tick)))
         rng = np.random.default_rng(cfg.seed if seed is None else int(seed))
@@ -489,4 +568,5 @@ class LockstepRollout:
             tcp_positions=np.asarray(tcp).reshape(-1, 3), policy_time_s=np.asarray(policy_s),
             sim_time_s=t * 1e-9, wall_time_s=time.perf_counter() - wall0, ik_failures=arm.ik_failures,
             clamped_steps=clamped, invalid_actions=session.invalid_actions, contacts=arm.contacts(),
-            tau_cov=cfg.coverage.tau_cov, T_world_jaw=self.T_world_jaw.copy()), anchor
+            tau_cov=cfg.coverage.tau_cov, T_world_jaw=self.T_world_jaw.copy(), shield_events=arm.shield_events,
+            shield_min_clearance=arm.shield_min_clearance), anchor
