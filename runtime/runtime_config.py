@@ -7,7 +7,8 @@ poses · ``[perception]`` the 20 Hz worker · ``[policy]`` which policy file, on
 ``[recording]`` where runs go, MCAP chunking, cloud period · ``[robot]`` base placement and the
 hand-eye calibration file · ``[workspace]`` ``[session]`` ``[gate]`` ``[history]`` the
 perception-policy core · ``[safety]`` every supervisor limit · ``[trajectory]`` ruckig shaping ·
-``[registration]`` online pose correction (off by default; ``docs/registration.md``).
+``[registration]`` online pose correction (off by default; ``docs/registration.md``) · ``[reach]``
+the reachability check of the calibrated placement at ``scan/start`` (:mod:`oralscan.runtime.reach`).
 
 The shipped defaults are ``runtime/configs/twin.toml`` (the twin) and ``runtime/configs/fr3.toml``
 (the real arm); both are complete, commented files.
@@ -24,6 +25,7 @@ import numpy as np
 from oralscan.drivers.config import ConfigError, load_toml, param
 from oralscan.runtime.pose_history import JointHistoryConfig
 from oralscan.runtime.policy import OnnxPolicyConfig
+from oralscan.runtime.reach import ReachCheckConfig
 from oralscan.runtime.recorder import RecorderConfig
 from oralscan.runtime.registration import RegistrationConfig
 from oralscan.runtime.safety import SafetyConfig, check_consistency
@@ -161,6 +163,8 @@ class RuntimeConfig:
     trajectory: TrajectoryConfig = param(default_factory=TrajectoryConfig, doc="joint trajectory shaping")
     registration: RegistrationConfig = param(default_factory=RegistrationConfig,
                                              doc="online pose correction (registration to the growing model)")
+    reach: ReachCheckConfig = param(default_factory=ReachCheckConfig,
+                                    doc="reachability of the placement, checked at scan/start")
 
     def __post_init__(self) -> None:
         if abs(self.trajectory.dt * self.control.rate_hz - 1.0) > 1e-9:

@@ -50,6 +50,7 @@ from oralscan.runtime.kinematics import Kinematics
 from oralscan.runtime.observation import DepthFrame
 from oralscan.runtime.policy import Policy
 from oralscan.runtime.pose_history import JointStateHistory, StampError
+from oralscan.runtime.reach import PlacementReach, check_placement
 from oralscan.runtime.recorder import Recorder, RecordingError
 from oralscan.runtime.registration import PoseCorrector
 from oralscan.runtime.runtime_config import RuntimeConfig, pose_matrix_from_config
@@ -117,13 +118,14 @@ class RunSummary:
     recording: str = ""                               # the newest scan's MCAP
     anchored: bool = False                            # the last reconstruction was re-anchored
     priority_error: str | None = None
+    reach: str = ""                                   # the last scan/start's reachability check
 
     def as_dict(self) -> dict[str, Any]:
         return dict(termination=self.termination, steps=self.steps, faults=self.faults,
                     faults_total=self.faults_total,
                     control=self.control, perception=self.perception, latency=self.latency,
                     counters=self.counters, recording=self.recording, anchored=self.anchored,
-                    priority_error=self.priority_error)
+                    priority_error=self.priority_error, reach=self.reach)
 
 
 class _LeashedSetpoint:
@@ -263,6 +265,12 @@ class RuntimeService:
         self.gate = DecisionGate(cfg.gate)
         self.history = JointStateHistory(cfg.history)
         self.workspace: WorkspaceConfig = cfg.workspace
+        self.reach: PlacementReach | None = None      # the last scan/start's reachability check
+        if cfg.reach.enabled:                         # seconds of IK: here, before the loop runs
+            try:
+                self.reach = self._check_reach()
+            except ValueError:                        # no start pose: scan/start says so
+                self.reach = None
         self.run_dir = run_dir
         self.summary = RunSummary()
         self.finished = asyncio.Event()
@@ -462,6 +470,13 @@ class RuntimeService:
             raise ValueError(f"unknown scan parameter(s) {sorted(params)}; allowed: workspace")
         if self._final_cloud is not None and self._final_cloud.is_alive():  # never block the loop on it
             raise IllegalTransition("the last scan's reconstruction is still being published; start again")
+        if self.cfg.reach.enabled:
+            self.reach = self._check_reach()
+            self.summary.reach = self.reach.message()
+            self._event(SafetyEvent(Rule.EXTERNAL_FAULT, Reaction.PASS, self.reach.message(), time.time_ns(),
+                                    active=False))
+            if not self.reach.ok:
+                raise ValueError(f"the placement is out of the arm's reach: {self.reach.message()}")
         self.supervisor.scan.start()
         self.supervisor.set_workspace(WorkspaceFrame(
             p_base_centre=(self.T_base_world @ np.r_[self.workspace.centre_array, 1.0])[:3],
@@ -517,6 +532,12 @@ class RuntimeService:
         self._event(event)
         if self.supervisor.scan.state is ScanState.RETRACT:
             self._plan_retract()
+
+    def _check_reach(self) -> PlacementReach:
+        """The reachability check (``[reach]``) of the placement in use: the standard-arch phantom
+        at the workspace centre (world axes), from the start pose's joints; cached per placement."""
+        q_start = self._solve_ik(self._start_pose(), "start pose")
+        return check_placement(self.kin, self.T_world_base, self.workspace.centre_array, q_start, self.cfg.reach)
 
     def _start_pose(self) -> np.ndarray:
         """T_base_tcp at the scan start: above ``start_offset``, scanner looking down world −z."""

@@ -53,6 +53,7 @@ from oralscan.drivers.protocol import Keys, ProtocolError, ToothCoverage
 from oralscan.drivers.scanner.driver import ScannerDriver
 from oralscan.drivers.scanner.source import DepthSource, Intrinsics
 from oralscan.runtime.kinematics import Kinematics
+from oralscan.runtime.workspace import WorkspaceConfig
 from oralscan.sim_twin.coverage import CoverageConfig, CoverageTracker
 from oralscan.sim_twin.jaws import JawModel, ReferenceSurfaces, generate_jaw, load_teeth3ds
 from oralscan.sim_twin.jaws.splits import HELD_OUT_SEEDS, TRAIN_SEEDS
@@ -413,8 +414,8 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--namespace", default="oralscan")
     p.add_argument("--jaw", default="held-out:0", help="held-out:N, train:N, seed:N or a Teeth3DS .obj")
     p.add_argument("--arch", choices=("lower", "upper"), default="lower")
-    p.add_argument("--centre", type=float, nargs=3, default=(0.5, 0.0, 0.2),
-                   help="where the jaw's dental centre sits in world (m)")
+    p.add_argument("--centre", type=float, nargs=3, default=WorkspaceConfig().centre,
+                   help="where the jaw's dental centre sits in world (m; default: the twin's placement)")
     p.add_argument("--run-dir", type=Path, default=None, help="write metrics.json and pictures here")
     p.add_argument("--no-noise", action="store_true", help="switch the scanner noise model off")
     p.add_argument("--seed", type=int, default=0, help="scanner noise seed")

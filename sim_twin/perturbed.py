@@ -46,6 +46,7 @@ from oralscan.drivers.protocol import Keys
 from oralscan.drivers.scanner.driver import ScannerDriver
 from oralscan.drivers.transforms import make_pose, so3_exp
 from oralscan.runtime.kinematics import Kinematics
+from oralscan.runtime.workspace import WorkspaceConfig
 from oralscan.sim_twin.jaws import JawModel
 from oralscan.sim_twin.node import SimClock, TwinArm, TwinDepthSource, resolve_jaw
 from oralscan.sim_twin.scanner import SimScanner, SimScannerConfig
@@ -108,8 +109,8 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--namespace", default="oralscan")
     p.add_argument("--jaw", default="seed:0", help="held-out:N, train:N, seed:N or a Teeth3DS .obj")
     p.add_argument("--arch", choices=("lower", "upper"), default="lower")
-    p.add_argument("--centre", type=float, nargs=3, default=(0.5, 0.0, 0.2),
-                   help="where the jaw's dental centre sits in world (m)")
+    p.add_argument("--centre", type=float, nargs=3, default=WorkspaceConfig().centre,
+                   help="where the jaw's dental centre sits in world (m; default: the twin's placement)")
     p.add_argument("--true-mount", type=Path, default=None,
                    help="[scanner_mount] TOML the twin's scanner really sits at (default: nominal)")
     p.add_argument("--no-noise", action="store_true", help="switch the scanner noise model off")
