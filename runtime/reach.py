@@ -262,15 +262,18 @@ def _scene(vertices: np.ndarray, faces: np.ndarray) -> o3d.t.geometry.Raycasting
 
 
 def sample_views(surface: ReachSurface, kinematics: Kinematics, T_world_base: np.ndarray = np.eye(4),
-                 cfg: ReachConfig = ReachConfig()) -> ViewSet:
+                 cfg: ReachConfig = ReachConfig(), T_world_start: np.ndarray | None = None) -> ViewSet:
     """Sample the views of every tooth region of ``surface`` (module docstring) and check them
     geometrically (line of sight, wand clearance); no IK here.
 
     Args:
         surface: the jaw's labelled samples and occluding mesh, in world.
         kinematics: the robot model (its flange → scanner mount places the wand).
-        T_world_base: (4, 4) robot base in world (orders the rolls: shaft toward the robot first).
+        T_world_base: (4, 4) robot base in world.
         cfg: sampling and clearance settings.
+        T_world_start: (4, 4) the scanner (or TCP) at the start pose: rolls whose wand shaft
+            points most upward plus most like the start pose's are tried first (default: the
+            shaft toward the robot base instead of the start pose's).
 
     Returns:
         The :class:`ViewSet` (every sampled view; ``clear`` marks the usable ones).
@@ -327,12 +330,15 @@ def sample_views(surface: ReachSurface, kinematics: Kinematics, T_world_base: np
         dist = scene.compute_distance(o3d.core.Tensor(flat.reshape(-1, 3).astype(np.float32))).numpy()
         ok = dist.reshape(len(flat), -1).min(axis=1) >= radius + cfg.wand_clearance
         clear_roll.reshape(-1)[np.flatnonzero(check)] = ok
-    # order rolls: the wand shaft (scanner −y, head → flange) up and toward the robot first
-    toward = T_world_base[:3, 3][None] - target
-    toward[:, 2] = 0.0
-    toward /= np.maximum(np.linalg.norm(toward, axis=1, keepdims=True), 1e-9)
+    # order rolls: the wand shaft (scanner −y, head → flange) up and like the start pose's first
+    if T_world_start is None:
+        hint = T_world_base[:3, 3][None] - target
+        hint[:, 2] = 0.0
+    else:
+        hint = np.broadcast_to(-np.asarray(T_world_start, dtype=np.float64)[:3, 1], target.shape).copy()
+    hint /= np.maximum(np.linalg.norm(hint, axis=1, keepdims=True), 1e-9)
     shaft = -Y
-    score = shaft[..., 2] + 0.5 * np.einsum("vki,vi->vk", shaft, toward) + 10.0 * clear_roll
+    score = shaft[..., 2] + np.einsum("vki,vi->vk", shaft, hint) + 10.0 * clear_roll
     order = np.argsort(-score, axis=1, kind="stable")
     cand = np.take_along_axis(T, order[:, :, None, None], axis=1)
     return ViewSet(jaw=surface.name, tooth=np.asarray(teeth, dtype=np.int32), region=np.asarray(regions, dtype=np.int8),
@@ -579,7 +585,9 @@ def check_placement(kinematics: Kinematics, T_world_base: np.ndarray, centre, q_
     worst, below = 1.0, []
     for arch in arches:
         surface = standard_arch(arch).transformed(placement_T_world_jaw(centre))
-        res = reachable(sample_views(surface, kinematics, T_world_base, cfg.views), kinematics, q_start, cfg.views)
+        T_world_start = T_world_base @ kinematics.fk(q_start, "scanner")
+        views = sample_views(surface, kinematics, T_world_base, cfg.views, T_world_start)
+        res = reachable(views, kinematics, q_start, cfg.views)
         clear, ok = clear + res.n_clear, ok + res.n_reachable
         worst = min(worst, res.worst_region_fraction())
         below += [f"{arch} {t} {r} {100 * f:.0f} %" for t, r, f in res.below(cfg.min_fraction)]

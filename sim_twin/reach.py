@@ -88,7 +88,8 @@ def sample_views(jaw: JawModel, rollout: RolloutConfig = RolloutConfig(), cfg: R
     kin = kinematics or Kinematics()
     ref = reference or ReferenceSurfaces.from_jaw(jaw, spacing=_SPACING)
     ro = LockstepRollout(jaw, rollout, kin, reference=ref)
-    views = sample_surface_views(jaw_surface(jaw, ro.T_world_jaw, ref), kin, ro.T_world_base, cfg)
+    views = sample_surface_views(jaw_surface(jaw, ro.T_world_jaw, ref), kin, ro.T_world_base, cfg,
+                                 ro.T_world_base @ kin.fk(ro.q_start, "scanner"))
     return views, ro.q_start.copy()
 
 
@@ -127,10 +128,10 @@ def jaw_reach(jaw: JawModel, centre=WorkspaceConfig().centre, yaw_deg: float = 0
 
 
 def _task(args: tuple) -> JawReach:
-    spec, arch, centre, yaw = args
+    spec, arch, centre, yaw, cfg = args
     t0 = time.perf_counter()
     jaw = next(iter(jaws_from_spec(spec, arch)))
-    res = jaw_reach(jaw, centre, yaw)
+    res = jaw_reach(jaw, centre, yaw, cfg)
     return JawReach(jaw.id, res.table(), res.n_clear, res.n_reachable, time.perf_counter() - t0)
 
 
@@ -174,12 +175,17 @@ def main(argv: list[str] | None = None) -> int:
                    help="the jaw's dental centre in world / base (m; default: the twin's placement)")
     p.add_argument("--yaw", type=float, default=0.0, help="jaw turn about world z (deg; default 0)")
     p.add_argument("--goal", type=float, default=0.98, help="least reachable fraction of every tooth region")
+    p.add_argument("--targets-per-region", type=int, default=ReachConfig().targets_per_region,
+                   help="target samples per tooth region (default %(default)s)")
+    p.add_argument("--directions", type=int, default=ReachConfig().directions_per_ring,
+                   help="tilted view directions per target besides the normal (default %(default)s)")
     p.add_argument("--jobs", type=int, default=1, help="parallel jaw processes (default 1)")
     p.add_argument("--json", type=Path, default=None, help="also write every jaw's table to this JSON file")
     args = p.parse_args(argv)
     spec = _parse_jaws(args.jaws)
     spec_ids(spec, args.arch)                    # fail now on a bad set
-    tasks = [(s, a, tuple(args.centre), args.yaw) for s, a in _jobs_for(spec, args.arch)]
+    cfg = replace(ReachConfig(), targets_per_region=args.targets_per_region, directions_per_ring=args.directions)
+    tasks = [(s, a, tuple(args.centre), args.yaw, cfg) for s, a in _jobs_for(spec, args.arch)]
     print(f"oralscan-reach: {len(tasks)} jaws, dental centre {list(args.centre)} m, yaw {args.yaw} deg, "
           f"goal {100 * args.goal:.0f} % per tooth region", flush=True)
     t0 = time.perf_counter()
