@@ -8,7 +8,9 @@ Usage::
 Policies: ``onnx:FILE`` (an exported policy, run by :class:`~oralscan.runtime.policy.OnnxPolicy`),
 ``random-net[:SEED]`` (a randomly initialised actor exported to ONNX first, the floor),
 ``dense-sweep``, ``nbv-volumetric``, ``nbv-frontier`` (:mod:`oralscan.policy_models.baselines`)
-and ``hold`` (never moves). Jaws: ``held-out`` | ``train`` (generator seeds) or a folder of
+``hold`` (never moves) and ``view-cover`` (privileged: IK-checked greedy set-cover views run with
+the action clip, the gate's wait and the IK iterations lifted — the ceiling row every policy is
+compared to, marked "(privileged)"). Jaws: ``held-out`` | ``train`` (generator seeds) or a folder of
 Teeth3DS files; episode i scans jaw i mod (number of jaws) with scanner-noise seed ``seed + i``.
 
 Every episode is one :class:`~oralscan.sim_twin.rollout.LockstepRollout` run; its metrics are
@@ -50,7 +52,9 @@ __all__ = ["PAPER_MAIN", "PAPER_TERMINATION", "JawRef", "EvalSettings", "parse_p
            "make_policy", "run_episode", "aggregate", "format_tables", "recompute_metrics",
            "evaluate", "main"]
 
-BASELINES = ("dense-sweep", "nbv-volumetric", "nbv-frontier", "hold")
+BASELINES = ("dense-sweep", "nbv-volumetric", "nbv-frontier", "hold", "view-cover")
+PRIVILEGED = ("view-cover",)
+"""Policies marked "(privileged)" in the tables: ground truth and no motion limit (the ceiling)."""
 
 PAPER_MAIN: dict[str, dict[str, Any]] = {
     "dense-sweep": {"method": "Anatomy-Guided Dense Sweep", "cd": 0.00784, "avg_cov": 47.28, "q10": 3.79,
@@ -154,6 +158,9 @@ def make_policy(label: str, kind: str, arg: str | None, rollout: LockstepRollout
         return FrontierNBVPolicy(ws, rollout.kinematics)
     if kind == "hold":
         return HoldPolicy()
+    if kind == "view-cover":
+        from oralscan.policy_models.baselines import ViewCoverPolicy
+        return ViewCoverPolicy(rollout)
     raise ValueError(f"policy {label!r}: unknown kind {kind!r}")
 
 
@@ -227,6 +234,9 @@ def run_episode(task: dict[str, Any]) -> dict[str, Any]:
     """
     settings: EvalSettings = task["settings"]
     cfg = settings.rollout_config(task["episode"])
+    if task["kind"] in PRIVILEGED:
+        from oralscan.policy_models.baselines import unlimited_rollout_config
+        cfg = unlimited_rollout_config(cfg)
     rollout = _rollout(task["jaw"], cfg)
     policy = make_policy(task["label"], task["kind"], task["arg"], rollout)
     out = Path(task["out"])
@@ -309,13 +319,14 @@ def format_tables(agg: dict[str, dict[str, Any]], markdown: bool = False) -> str
     main_rows, term_rows = [], []
     for label, a in agg.items():
         n = a["episodes"]
-        main_rows.append((label, f"{a['cd']:.5f}", f"{a['avg_cov']:.2f}", f"{a['q10']:.2f}", f"{a['auc']:.4f}",
+        shown = f"{label} (privileged)" if _kind_of(label) in PRIVILEGED else label
+        main_rows.append((shown, f"{a['cd']:.5f}", f"{a['avg_cov']:.2f}", f"{a['q10']:.2f}", f"{a['auc']:.4f}",
                           f"{a['success']} / {n}"))
         ref = PAPER_MAIN.get(_kind_of(label))
         if ref is not None:
             main_rows.append((f"  paper: {ref['method']}", f"{ref['cd']:.5f}", f"{ref['avg_cov']:.2f}",
                               f"{ref['q10']:.2f}", f"{ref['auc']:.4f}", ref["success"]))
-        term_rows.append((label, f"{a['executed_steps']:.1f}", f"{a['term_success']} / {n}",
+        term_rows.append((shown, f"{a['executed_steps']:.1f}", f"{a['term_success']} / {n}",
                           f"{a['term_horizon']} / {n}", f"{a['term_far']} / {n}", f"{a['policy_ms_p95']:.1f}"))
     for key in ("coverage-only", "full-reward"):
         ref = PAPER_MAIN[key]
@@ -467,7 +478,8 @@ def _markdown(report: dict[str, Any], agg: dict[str, dict[str, Any]]) -> str:
 def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="oralscan-eval", description=__doc__.split("\n")[0])
     p.add_argument("--policy", action="append", required=True,
-                   help="onnx:FILE | random-net[:SEED] | dense-sweep | nbv-volumetric | nbv-frontier | hold (repeatable)")
+                   help="onnx:FILE | random-net[:SEED] | dense-sweep | nbv-volumetric | nbv-frontier | hold | view-cover "
+                        "(repeatable)")
     p.add_argument("--jaws", default="held-out", help="held-out | train | folder of Teeth3DS files (default held-out)")
     p.add_argument("--arch", default="lower", choices=("lower", "upper"), help="arch to scan (default lower)")
     p.add_argument("--episodes", type=int, default=10, help="episodes per policy (default 10)")

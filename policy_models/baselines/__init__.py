@@ -3,7 +3,9 @@
 - :class:`DenseSweepPolicy` (``dense-sweep``): Anatomy-Guided Dense Sweep, privileged jaw model;
 - :class:`VolumetricNBVPolicy` (``nbv-volumetric``): Volumetric Information-Gain NBV;
 - :class:`FrontierNBVPolicy` (``nbv-frontier``): Surface-Frontier NBV;
-- :class:`HoldPolicy` (``hold``): the do-nothing reference (zero action every step).
+- :class:`HoldPolicy` (``hold``): the do-nothing reference (zero action every step);
+- :class:`ViewCoverPolicy` (``view-cover``, privileged): IK-checked greedy set-cover views with
+  the motion limits lifted — the ceiling row, not a method.
 
 All filter their candidate views with :mod:`.view_filter`.
 """
@@ -15,6 +17,7 @@ from oralscan.runtime.policy import Policy
 from .dense_sweep import DenseSweepConfig, DenseSweepPolicy
 from .nbv_frontier import FrontierNBVConfig, FrontierNBVPolicy
 from .nbv_volumetric import VolumetricNBVConfig, VolumetricNBVPolicy
+from .view_cover import ViewCoverConfig, ViewCoverPolicy, unlimited_rollout_config
 from .view_filter import ViewFilter, ViewFilterConfig, relative_action
 
 
@@ -33,4 +36,4 @@ class HoldPolicy(Policy):
 
 __all__ = ["DenseSweepConfig", "DenseSweepPolicy", "FrontierNBVConfig", "FrontierNBVPolicy",
            "VolumetricNBVConfig", "VolumetricNBVPolicy", "ViewFilter", "ViewFilterConfig",
-           "relative_action", "HoldPolicy"]
+           "relative_action", "HoldPolicy", "ViewCoverConfig", "ViewCoverPolicy", "unlimited_rollout_config"]
