@@ -120,3 +120,29 @@ def test_parallel_episodes_equal_serial_ones(tmp_path):
     b = json.loads((tmp_path / "b" / "report.json").read_text())["episodes"]
     for x, y in zip(a, b):
         assert (x["jaw"], x["cd"], x["avg_cov"], x["auc"], x["c_bar"]) == (y["jaw"], y["cd"], y["avg_cov"], y["auc"], y["c_bar"])
+
+
+def test_the_ceiling_row_is_marked_privileged_and_runs_unlimited():
+    row = {"episodes": 2, "cd": 0.001, "avg_cov": 90.0, "q10": 80.0, "auc": 0.6, "success": 1,
+           "executed_steps": 40.0, "term_success": 1, "term_horizon": 1, "term_far": 0, "policy_ms_p95": 1.0}
+    text = ev.format_tables({"view-cover": row})
+    assert text.count("view-cover (privileged)") == 2          # main and termination tables
+    assert ev.parse_policy("view-cover") == ("view-cover", None)
+    from oralscan.policy_models.baselines import unlimited_rollout_config
+    from oralscan.sim_twin.rollout import RolloutConfig
+    base = RolloutConfig()
+    cfg = unlimited_rollout_config(base)
+    assert cfg.session.action_clip * 0.01 >= 0.5 and cfg.gate.max_wait > base.gate.max_wait
+    assert cfg.arm.ik_max_iters > base.arm.ik_max_iters and cfg.workspace == base.workspace
+
+
+@pytest.mark.slow
+def test_view_cover_reaches_its_planned_views(tmp_path):
+    """One short ceiling episode: each decision jumps to a planned view, and it covers more than
+    the dense sweep's first steps could."""
+    argv = ["--policy", "view-cover", "--jaws", "held-out", "--episodes", "1", "--horizon", "20", "--quiet",
+            "--out", str(tmp_path)]
+    assert ev.main(argv) == 0
+    (row,) = json.loads((tmp_path / "report.json").read_text())["episodes"]
+    assert row["invalid_actions"] == 0 and row["clamped_steps"] == 0
+    assert row["avg_cov"] > 0.3
