@@ -458,8 +458,14 @@ class RuntimeService:
     def start_scan(self, params: dict[str, Any] | None = None) -> None:
         """Begin a scan: idle → approach. ``params`` may override ``workspace`` keys.
 
+        With ``[reach] enabled`` the placement is checked first (:func:`check_placement`: the
+        standard-arch phantom at the workspace centre); its line goes to the summary and a
+        safety event, and a tooth region below ``[reach] min_fraction`` refuses the scan.
+
         Raises:
-            IllegalTransition: not idle, or the last scan's reconstruction is still being published. ValueError: bad workspace parameters.
+            IllegalTransition: not idle, or the last scan's reconstruction is still being published.
+            ValueError: bad workspace parameters, an unreachable start pose, or a placement out
+                of reach (the message names the unreachable teeth).
         """
         params = dict(params or {})
         if "workspace" in params:
