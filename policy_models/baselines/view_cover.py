@@ -14,7 +14,8 @@ in world, the arm's start configuration):
    free line of sight through the jaw mesh;
 3. **set cover**: greedily the view that sees the most samples not seen yet, until the next one
    would add fewer than ``min_gain`` or ``max_views`` are chosen; the chosen views are visited in
-   nearest-neighbour order from the start pose (position + ``rotation_weight`` · angle).
+   nearest-neighbour order of their IK solutions from the start joints, each checked with the
+   rollout arm's own IK from the previous view's joints (a view it misses is dropped).
 
 Each :meth:`ViewCoverPolicy.act` returns the unclipped action to the next view (the rollout it
 runs in lifts the motion limits: :func:`unlimited_rollout_config`), then holds still once every
@@ -54,8 +55,6 @@ class ViewCoverConfig:
                                      doc="a sample counts as seen within this angle of the optical axis (dropout start)")
     min_gain: int = param(20, lo=1, hi=100_000, doc="stop choosing views adding fewer new samples than this")
     max_views: int = param(140, lo=1, hi=10_000, doc="most views chosen (keep below the horizon)")
-    rotation_weight: float = param(0.02, lo=0.0, hi=1.0, unit="m/rad",
-                                   doc="tour order: metres of travel one radian of turn is worth")
 
 
 def unlimited_rollout_config(cfg):
@@ -115,9 +114,10 @@ class ViewCoverPolicy(Policy):
         views = sample_views(surface, kin, rollout.T_world_base, cfg.views, T_start)
         res = reachable(views, kin, rollout.q_start, cfg.views)
         T_sc_tcp = kin.T_scanner_tcp
-        poses = [res.T_world_scanner[i] for i in np.flatnonzero(res.reachable)]
-        poses = [T for T in poses if not any(clamp_to_workspace((T @ T_sc_tcp)[:3, 3], ws)[1:])]
-        self.candidates = len(poses)
+        keep = [i for i in np.flatnonzero(res.reachable)
+                if not any(clamp_to_workspace((res.T_world_scanner[i] @ T_sc_tcp)[:3, 3], ws)[1:])]
+        poses, sols = res.T_world_scanner[keep], res.q[keep]
+        self.candidates = len(keep)
         """IK-reachable, workspace-kept candidate views."""
         sc = rollout.scanner.config
         scene = o3d.t.geometry.RaycastingScene()
@@ -136,18 +136,27 @@ class ViewCoverPolicy(Policy):
             covered[seen[best]] = True
         self.planned_coverage = float(covered.mean()) if ref.size else 0.0
         """Fraction of the reference samples the chosen views see (geometric, before the scan)."""
-        self.views = self._tour([poses[i] @ T_sc_tcp for i in chosen], T_start @ T_sc_tcp)
+        self.views = self._tour(rollout, [poses[i] @ T_sc_tcp for i in chosen], sols[chosen])
         """(T_world_tcp (4, 4)) the views in visiting order."""
         self.reset()
 
-    def _tour(self, views: list[np.ndarray], T_from: np.ndarray) -> list[np.ndarray]:
-        """Nearest-neighbour order from ``T_from`` (position + rotation_weight · angle)."""
-        left, order, here = list(views), [], T_from
+    @staticmethod
+    def _tour(rollout, views: list[np.ndarray], sols: np.ndarray) -> list[np.ndarray]:
+        """Visiting order: nearest neighbour in joint space (the views' IK solutions from the
+        start), from the start joints; a view the rollout's arm IK (from the previous view's
+        joints, its tolerances and iterations) does not reach is dropped, so every kept view is
+        one decision away from the last."""
+        kin, arm = rollout.kinematics, rollout.cfg.arm
+        T_base_world = np.linalg.inv(rollout.T_world_base)
+        left = list(range(len(views)))
+        q, order = np.asarray(rollout.q_start, dtype=np.float64), []
         while left:
-            cost = [np.linalg.norm(T[:3, 3] - here[:3, 3])
-                    + self.cfg.rotation_weight * np.linalg.norm(pin.log3(here[:3, :3].T @ T[:3, :3])) for T in left]
-            here = left.pop(int(np.argmin(cost)))
-            order.append(here)
+            k = left.pop(int(np.argmin([np.abs(sols[i] - q).max() for i in left])))
+            res = kin.solve_ik(q, T_base_world @ views[k], tol_pos=arm.ik_tol_pos, tol_rot=arm.ik_tol_rot,
+                               max_iters=arm.ik_max_iters)
+            if res.ok:
+                q = np.asarray(res.q)
+                order.append(views[k])
         return order
 
     def reset(self) -> None:
