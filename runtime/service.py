@@ -266,6 +266,7 @@ class RuntimeService:
         self.history = JointStateHistory(cfg.history)
         self.workspace: WorkspaceConfig = cfg.workspace
         self.reach: PlacementReach | None = None      # the last scan/start's reachability check
+        self._reach_centre: tuple[float, ...] | None = None  # the workspace centre it was checked at
         if cfg.reach.enabled:                         # seconds of IK: here, before the loop runs
             try:
                 self.reach = self._check_reach()
@@ -477,7 +478,8 @@ class RuntimeService:
         if self._final_cloud is not None and self._final_cloud.is_alive():  # never block the loop on it
             raise IllegalTransition("the last scan's reconstruction is still being published; start again")
         if self.cfg.reach.enabled:
-            self.reach = self._check_reach()
+            if self.reach is None or self._reach_centre != tuple(self.workspace.centre):
+                self.reach = self._check_reach()      # a new placement (workspace override)
             self.summary.reach = self.reach.message()
             self._event(SafetyEvent(Rule.EXTERNAL_FAULT, Reaction.PASS, self.reach.message(), time.time_ns(),
                                     active=False))
@@ -542,6 +544,7 @@ class RuntimeService:
     def _check_reach(self) -> PlacementReach:
         """The reachability check (``[reach]``) of the placement in use: the standard-arch phantom
         at the workspace centre (world axes), from the start pose's joints; cached per placement."""
+        self._reach_centre = tuple(self.workspace.centre)
         q_start = self._solve_ik(self._start_pose(), "start pose")
         return check_placement(self.kin, self.T_world_base, self.workspace.centre_array, q_start, self.cfg.reach)
 
