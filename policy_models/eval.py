@@ -7,9 +7,11 @@ Usage::
 
 Policies: ``onnx:FILE`` (an exported policy, run by :class:`~oralscan.runtime.policy.OnnxPolicy`),
 ``random-net[:SEED]`` (a randomly initialised actor exported to ONNX first, the floor),
-``dense-sweep``, ``nbv-volumetric``, ``nbv-frontier``, ``planned-teacher`` (privileged: it reads
-the twin's true coverage state; its rows are marked "(privileged)") (:mod:`oralscan.policy_models.baselines`)
-and ``hold`` (never moves). Jaws: ``held-out`` | ``train`` (generator seeds) or a folder of
+``dense-sweep``, ``nbv-volumetric``, ``nbv-frontier`` (:mod:`oralscan.policy_models.baselines`),
+``hold`` (never moves), ``planned-teacher`` (privileged: it reads the twin's true coverage state)
+and ``view-cover`` (privileged: IK-checked greedy set-cover views run with the action clip, the
+gate's wait and the IK iterations lifted — the ceiling row every policy is compared to); rows of
+privileged policies are marked "(privileged)". Jaws: ``held-out`` | ``train`` (generator seeds) or a folder of
 Teeth3DS files; episode i scans jaw i mod (number of jaws) with scanner-noise seed ``seed + i``.
 
 Every episode is one :class:`~oralscan.sim_twin.rollout.LockstepRollout` run; its metrics are
@@ -55,10 +57,11 @@ __all__ = ["PAPER_MAIN", "PAPER_TERMINATION", "PRIVILEGED", "JawRef", "EvalSetti
            "make_policy", "run_episode", "aggregate", "format_tables", "recompute_metrics",
            "evaluate", "main"]
 
-BASELINES = ("dense-sweep", "nbv-volumetric", "nbv-frontier", "planned-teacher", "hold")
+BASELINES = ("dense-sweep", "nbv-volumetric", "nbv-frontier", "planned-teacher", "hold", "view-cover")
 
-PRIVILEGED = ("planned-teacher",)
-"""Policies that read the twin's true coverage state (simulation only): their table rows say so."""
+PRIVILEGED = ("planned-teacher", "view-cover")
+"""Policies marked "(privileged)" in the tables: they read the twin's ground truth (the planned
+teacher its true coverage state; view-cover also runs with no motion limit: the ceiling)."""
 
 PAPER_MAIN: dict[str, dict[str, Any]] = {
     "dense-sweep": {"method": "Anatomy-Guided Dense Sweep", "cd": 0.00784, "avg_cov": 47.28, "q10": 3.79,
@@ -167,6 +170,9 @@ def make_policy(label: str, kind: str, arg: str | None, rollout: LockstepRollout
         return FrontierNBVPolicy(ws, rollout.kinematics)
     if kind == "hold":
         return HoldPolicy()
+    if kind == "view-cover":
+        from oralscan.policy_models.baselines import ViewCoverPolicy
+        return ViewCoverPolicy(rollout)
     raise ValueError(f"policy {label!r}: unknown kind {kind!r}")
 
 
@@ -276,6 +282,9 @@ def run_episode(task: dict[str, Any], report: Callable[[tuple], None] | None = N
     """
     settings: EvalSettings = task["settings"]
     cfg = settings.rollout_config(task["episode"])
+    if task["kind"] in PRIVILEGED:
+        from oralscan.policy_models.baselines import unlimited_rollout_config
+        cfg = unlimited_rollout_config(cfg)
     rollout = _rollout(task["jaw"], cfg)
     policy = make_policy(task["label"], task["kind"], task["arg"], rollout)
     out = Path(task["out"])
@@ -369,14 +378,14 @@ def format_tables(agg: dict[str, dict[str, Any]], markdown: bool = False) -> str
     main_rows, term_rows = [], []
     for label, a in agg.items():
         n = a["episodes"]
-        name = f"{label} (privileged)" if _kind_of(label) in PRIVILEGED else label
-        main_rows.append((name, f"{a['cd']:.5f}", f"{a['avg_cov']:.2f}", f"{a['q10']:.2f}", f"{a['auc']:.4f}",
+        shown = f"{label} (privileged)" if _kind_of(label) in PRIVILEGED else label
+        main_rows.append((shown, f"{a['cd']:.5f}", f"{a['avg_cov']:.2f}", f"{a['q10']:.2f}", f"{a['auc']:.4f}",
                           f"{a['success']} / {n}"))
         ref = PAPER_MAIN.get(_kind_of(label))
         if ref is not None:
             main_rows.append((f"  paper: {ref['method']}", f"{ref['cd']:.5f}", f"{ref['avg_cov']:.2f}",
                               f"{ref['q10']:.2f}", f"{ref['auc']:.4f}", ref["success"]))
-        term_rows.append((name, f"{a['executed_steps']:.1f}", f"{a['term_success']} / {n}",
+        term_rows.append((shown, f"{a['executed_steps']:.1f}", f"{a['term_success']} / {n}",
                           f"{a['term_horizon']} / {n}", f"{a['term_far']} / {n}", f"{a['policy_ms_p95']:.1f}"))
     for key in ("coverage-only", "full-reward"):
         ref = PAPER_MAIN[key]
@@ -579,8 +588,8 @@ def _markdown(report: dict[str, Any], agg: dict[str, dict[str, Any]]) -> str:
 def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="oralscan-eval", description=__doc__.split("\n")[0])
     p.add_argument("--policy", action="append", required=True,
-                   help="onnx:FILE | random-net[:SEED] | dense-sweep | nbv-volumetric | nbv-frontier | "
-                        "planned-teacher (privileged) | hold (repeatable)")
+                   help="onnx:FILE | random-net[:SEED] | dense-sweep | nbv-volumetric | nbv-frontier | hold | "
+                        "planned-teacher (privileged) | view-cover (privileged ceiling) (repeatable)")
     p.add_argument("--jaws", default="held-out", help="held-out | train | folder of Teeth3DS files (default held-out)")
     p.add_argument("--arch", default="lower", choices=("lower", "upper"), help="arch to scan (default lower)")
     p.add_argument("--episodes", type=int, default=10, help="episodes per policy (default 10)")

@@ -10,7 +10,8 @@ perception-policy core · ``[safety]`` every supervisor limit · ``[trajectory]`
 ``[registration]`` online pose correction (off by default; ``docs/registration.md``) ·
 ``[security]`` optional bus authentication (:class:`~oralscan.drivers.security.NodeSecurity`:
 certificate, key, CA, role, router; relative paths are relative to the config file). Without it
-the bus is open; ``docs/security.md`` says what each mode trusts.
+the bus is open; ``docs/security.md`` says what each mode trusts. ``[reach]`` the
+reachability check of the calibrated placement at ``scan/start`` (:mod:`oralscan.runtime.reach`).
 
 The shipped defaults are ``runtime/configs/twin.toml`` (the twin) and ``runtime/configs/fr3.toml``
 (the real arm); both are complete, commented files.
@@ -28,6 +29,7 @@ from oralscan.drivers.config import ConfigError, from_dict, merge_tables, param,
 from oralscan.drivers.security import NodeSecurity, resolve_security_paths
 from oralscan.runtime.pose_history import JointHistoryConfig
 from oralscan.runtime.policy import OnnxPolicyConfig
+from oralscan.runtime.reach import ReachCheckConfig
 from oralscan.runtime.recorder import RecorderConfig
 from oralscan.runtime.registration import RegistrationConfig
 from oralscan.runtime.safety import DEFAULT_CONFIG_PATH as SAFETY_BASE_PATH
@@ -170,6 +172,8 @@ class RuntimeConfig:
                                              doc="online pose correction (registration to the growing model)")
     security: NodeSecurity | None = param(None, doc="bus authentication (mutual TLS through the "
                                                     "router, docs/security.md); absent: open bus")
+    reach: ReachCheckConfig = param(default_factory=ReachCheckConfig,
+                                    doc="reachability of the placement, checked at scan/start")
 
     def __post_init__(self) -> None:
         if abs(self.trajectory.dt * self.control.rate_hz - 1.0) > 1e-9:

@@ -5,7 +5,9 @@
 - :class:`FrontierNBVPolicy` (``nbv-frontier``): Surface-Frontier NBV;
 - :class:`PlannedTeacherPolicy` (``planned-teacher``): privileged planned teacher (jaw model and
   the twin's true coverage state; simulation only, the label source for training);
-- :class:`HoldPolicy` (``hold``): the do-nothing reference (zero action every step).
+- :class:`HoldPolicy` (``hold``): the do-nothing reference (zero action every step);
+- :class:`ViewCoverPolicy` (``view-cover``, privileged): IK-checked greedy set-cover views with
+  the motion limits lifted — the ceiling row, not a method.
 
 All filter their candidate views with :mod:`.view_filter`.
 """
@@ -18,6 +20,7 @@ from .dense_sweep import DenseSweepConfig, DenseSweepPolicy
 from .nbv_frontier import FrontierNBVConfig, FrontierNBVPolicy
 from .nbv_volumetric import VolumetricNBVConfig, VolumetricNBVPolicy
 from .planned_teacher import PlannedTeacherConfig, PlannedTeacherPolicy
+from .view_cover import ViewCoverConfig, ViewCoverPolicy, unlimited_rollout_config
 from .view_filter import ViewFilter, ViewFilterConfig, relative_action
 
 
@@ -35,5 +38,6 @@ class HoldPolicy(Policy):
 
 
 __all__ = ["DenseSweepConfig", "DenseSweepPolicy", "FrontierNBVConfig", "FrontierNBVPolicy",
-           "VolumetricNBVConfig", "VolumetricNBVPolicy", "PlannedTeacherConfig", "PlannedTeacherPolicy", "ViewFilter", "ViewFilterConfig",
-           "relative_action", "HoldPolicy"]
+           "VolumetricNBVConfig", "VolumetricNBVPolicy", "PlannedTeacherConfig", "PlannedTeacherPolicy", "ViewFilter",
+           "ViewFilterConfig", "relative_action", "HoldPolicy", "ViewCoverConfig", "ViewCoverPolicy",
+           "unlimited_rollout_config"]
