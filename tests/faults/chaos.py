@@ -35,8 +35,10 @@ __all__ = ["DRIVER_TO_RUNTIME", "RUNTIME_TO_DRIVER", "Fault", "Drop", "Stall", "
            "Duplicate", "Reorder", "Freeze", "Garbage", "AllNanDepth", "DropEvery", "ChaosProxy"]
 
 DRIVER_TO_RUNTIME = ("joint_states", "arm_status", "depth", "camera_info", "contact")
+# Not "tf" / "tf_static": their keys are global (the ROS 2 bridge's /tf), the same on both sides, so
+# a route would feed the proxy its own output.
 RUNTIME_TO_DRIVER = ("joint_command", "status", "tcp_target", "policy_step", "safety_event",
-                     "cloud", "tf")
+                     "cloud")
 
 Out = list[tuple[float, bytes]]
 """What a fault forwards for one sample: (delay s, payload bytes) pairs, possibly none."""
