@@ -33,6 +33,7 @@ from pathlib import Path
 
 import numpy as np
 
+from oralscan.drivers.cli_common import finish_parser
 from oralscan.runtime.kinematics import Kinematics
 from oralscan.runtime.reach import REGION_NAMES, ReachConfig, ReachResult, ReachSurface, ViewSet, reachable
 from oralscan.runtime.reach import sample_views as sample_surface_views
@@ -181,7 +182,7 @@ def main(argv: list[str] | None = None) -> int:
                    help="tilted view directions per target besides the normal (default %(default)s)")
     p.add_argument("--jobs", type=int, default=1, help="parallel jaw processes (default 1)")
     p.add_argument("--json", type=Path, default=None, help="also write every jaw's table to this JSON file")
-    args = p.parse_args(argv)
+    args = finish_parser(p).parse_args(argv)
     spec = _parse_jaws(args.jaws)
     spec_ids(spec, args.arch)                    # fail now on a bad set
     cfg = replace(ReachConfig(), targets_per_region=args.targets_per_region, directions_per_ring=args.directions)

@@ -553,8 +553,11 @@ def test_each_scan_is_recorded_in_a_file_of_its_own(rig):
     previous = rig.recordings()[-2]
     before = list(read_messages(previous, allow_truncated=False))  # complete, with its summary
     assert any(m.topic == "/oralscan/runtime/scan/start" for m in before), previous.name
-    wait_for(lambda: any(True for _ in _safe_read(newest)), 10.0, f"{newest.name} written")
-    first = next(iter(_safe_read(newest)))
+    wait_for(lambda: any(m.topic != "/tf_static" for m in _safe_read(newest)), 10.0, f"{newest.name} written")
+    # each file opens with the latched /tf_static (so it stands on its own), then that scan's start
+    written = list(_safe_read(newest))
+    assert written[0].topic == "/tf_static", written[0].topic
+    first = next(m for m in written if m.topic != "/tf_static")
     assert first.topic == "/oralscan/runtime/scan/start", first.topic
     assert max(m.log_time_ns for m in before) <= first.log_time_ns
     rig.to_idle()
