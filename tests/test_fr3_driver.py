@@ -516,6 +516,12 @@ def test_commands_stamped_beyond_the_tolerance_of_the_host_clock_are_rejected():
         pub = bus.Publisher(b, KEYS.joint_command, p.JOINT_STATE)
         assert _wait(lambda: (pub.put(p.joint_state(time.time_ns(), Q0, np.zeros(7))),
                               driver.stats.commands_applied > 0)[1])
+
+        def settled() -> bool:  # the loop's last puts may still be in flight on a loaded host
+            before = driver.stats.commands_applied
+            time.sleep(0.3)
+            return driver.stats.commands_applied == before
+        assert _wait(settled)
         applied = driver.stats.commands_applied
         for n, skew in enumerate((3600 * 10**9, 2 * 10**9, -2 * 10**9, -3600 * 10**9), 1):
             pub.put(p.joint_state(time.time_ns() + skew, moved, np.zeros(7)))
