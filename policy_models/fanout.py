@@ -1,0 +1,49 @@
+"""Ray fan-out for training and evaluation (never imported by the runtime service).
+
+One place starts and stops Ray for ``oralscan-train`` (DAgger collection) and ``oralscan-eval``
+(episode fan-out): :func:`ray_cluster` starts a local instance with one worker slot per core
+(``address=None``) or joins an existing cluster (``address="auto"`` or ``"host:port"``), which is
+how a user with more machines trains and evaluates. Workers are Ray actors that each own one
+environment; the caller batches policy inference itself.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+from collections.abc import Iterator
+
+__all__ = ["ray_cluster", "default_workers"]
+
+
+def default_workers() -> int:
+    """Worker actors by default: one per core of this machine."""
+    return max(1, os.cpu_count() or 1)
+
+
+@contextlib.contextmanager
+def ray_cluster(address: str | None = None, num_cpus: int | None = None) -> Iterator["object"]:
+    """Ray, initialised for the block and shut down after it (the ``ray`` module is yielded).
+
+    Args:
+        address: None = start a local instance on this machine; otherwise the address of an
+            existing cluster to join (``"auto"``, ``"host:port"``, ``"ray://host:10001"``).
+        num_cpus: CPU slots of a local instance (default: every core); ignored when joining.
+
+    A Ray already initialised by the caller is used as it is and left running.
+    """
+    if num_cpus is not None and num_cpus < 1:
+        raise ValueError(f"num_cpus must be >= 1, got {num_cpus}")
+    os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
+    import ray
+    if ray.is_initialized():
+        yield ray
+        return
+    if address is None:
+        ray.init(num_cpus=num_cpus or default_workers(), include_dashboard=False, log_to_driver=False)
+    else:
+        ray.init(address=address, log_to_driver=False)
+    try:
+        yield ray
+    finally:
+        ray.shutdown()
