@@ -23,9 +23,17 @@ Output (``--out``): ``report.json`` (settings, every episode, aggregates, the pa
 the AUC holds it, with the min–max band), ``episodes/<policy>/<jaw>.npz`` (final
 reconstruction and histories: :func:`recompute_metrics` recomputes the numbers from it) and,
 with ``--mcap``, ``mcap/<policy>/<jaw>.mcap``. The main-table and termination-table rows are
-printed side by side for all policies with the paper's numbers as reference rows. Episodes run
-in parallel on ``--jobs`` processes (spawn); a progress line on stderr moves with every decision
-step of every running episode (:class:`EvalProgress`).
+printed side by side for all policies with the paper's numbers as reference rows.
+
+``--jobs 1`` (the default) runs the episodes one after another in this process, with no Ray.
+``--jobs N > 1`` fans them out on Ray (:func:`~oralscan.policy_models.fanout.ray_cluster`): N
+worker actors of one CPU each, on a local Ray instance started for the run, or on an existing
+cluster joined with ``--address`` (then ``--jobs`` counts the cluster's worker slots to use and
+``--out`` must be a folder every node can write, since workers save the episode files). The rows
+are the same whichever way they ran (each episode is seeded on its own). A progress line on
+stderr moves with every decision step of every running episode (:class:`EvalProgress`; Ray
+workers report through a small inbox actor). A failing episode stops the run with an
+:class:`EpisodeError` naming it (exit status 1); Ray is shut down on every way out.
 """
 
 from __future__ import annotations
@@ -33,10 +41,10 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import multiprocessing as mp
 import os
 import sys
 import time
+import traceback
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any, Callable
@@ -53,8 +61,8 @@ from oralscan.sim_twin.metrics import EpisodeMetrics, episode_metrics
 from oralscan.sim_twin.rollout import EpisodeResult, LockstepRollout, RolloutConfig
 from oralscan.drivers.cli_common import finish_parser
 
-__all__ = ["PAPER_MAIN", "PAPER_TERMINATION", "PRIVILEGED", "JawRef", "EvalSettings", "parse_policy", "jaw_refs",
-           "make_policy", "run_episode", "aggregate", "format_tables", "recompute_metrics",
+__all__ = ["PAPER_MAIN", "PAPER_TERMINATION", "PRIVILEGED", "JawRef", "EvalSettings", "EpisodeError", "parse_policy",
+           "jaw_refs", "make_policy", "run_episode", "aggregate", "format_tables", "recompute_metrics",
            "evaluate", "main"]
 
 BASELINES = ("dense-sweep", "nbv-volumetric", "nbv-frontier", "planned-teacher", "hold", "view-cover")
@@ -257,19 +265,29 @@ class _StepReporter:
         self.send((self.index, self.steps, self.horizon, float(c_bar)))
 
 
-_STEP_QUEUE: Any = None   # in a pool worker: the SimpleQueue that carries step reports home
-
-
-def _init_worker(queue: Any) -> None:
-    """Pool initializer: the worker runs under normal scheduling (a parent that set itself
-    SCHED_FIFO — the fault-injection tests' runtime does — must not make the episodes
-    real-time: they would starve the parent's progress loop) and reports steps on ``queue``."""
-    global _STEP_QUEUE
+def _normal_scheduling() -> None:
+    """Run this worker process under normal scheduling: a parent that set itself SCHED_FIFO (the
+    fault-injection tests' runtime does) must not make the episodes real-time, they would starve
+    the parent's progress loop."""
     try:
         os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
     except (OSError, AttributeError):     # not Linux, or not permitted: keep the inherited policy
         pass
-    _STEP_QUEUE = queue
+
+
+class EpisodeError(RuntimeError):
+    """An episode failed, here or in a Ray worker; the message names it (policy, jaw, seed) and
+    the cause, ``detail`` holds the traceback text (the worker's, for a Ray worker)."""
+
+    def __init__(self, message: str, detail: str = "") -> None:
+        super().__init__(message)
+        self.detail = detail
+
+
+def _describe(task: dict[str, Any]) -> str:
+    """The episode of ``task`` in words, for error messages."""
+    return (f"episode {task['episode']} of policy {task['label']!r} (jaw {task['jaw'].jaw_id}, "
+            f"noise seed {task['settings'].seed + task['episode']})")
 
 
 def run_episode(task: dict[str, Any], report: Callable[[tuple], None] | None = None) -> dict[str, Any]:
@@ -277,8 +295,8 @@ def run_episode(task: dict[str, Any], report: Callable[[tuple], None] | None = N
 
     Task keys: index (position in the run), label, kind, arg (the policy), jaw (:class:`JawRef`),
     episode (index), settings (:class:`EvalSettings`), out (folder), mcap (bool). ``report``
-    receives ``(index, step, horizon, c̄)`` after every decision step (in a pool worker: the
-    queue of :func:`_init_worker`).
+    receives ``(index, step, horizon, c̄)`` after every decision step (in a Ray worker: a
+    call that puts it into the run's inbox actor).
     """
     settings: EvalSettings = task["settings"]
     cfg = settings.rollout_config(task["episode"])
@@ -294,7 +312,6 @@ def run_episode(task: dict[str, Any], report: Callable[[tuple], None] | None = N
         mcap = McapObserver(out / "mcap" / _slug(task["label"]) / f"{name}.mcap",
                             {"jaw": task["jaw"].jaw_id, "policy": task["label"],
                              "horizon": str(settings.horizon), "tau_cov": repr(settings.tau_cov)})
-    report = report if report is not None else (_STEP_QUEUE.put if _STEP_QUEUE is not None else None)
     observer = mcap if report is None else _StepReporter(task.get("index", 0), settings.horizon, report, mcap)
     result = None
     try:
@@ -306,9 +323,103 @@ def run_episode(task: dict[str, Any], report: Callable[[tuple], None] | None = N
     return _row(result, task, npz.relative_to(out), None if mcap is None else mcap.path.relative_to(out))
 
 
-def _indexed_episode(task: dict[str, Any]) -> tuple[int, dict[str, Any]]:
-    """Pool worker: ``(task index, row)`` of :func:`run_episode`."""
-    return task["index"], run_episode(task)
+class _EpisodeWorker:
+    """Body of a Ray worker actor (one CPU): runs episodes one at a time, sending each decision
+    step's report to the inbox actor and waiting for it to arrive, so a step is in the inbox
+    before its episode's row is returned."""
+
+    def __init__(self, inbox: Any) -> None:
+        _normal_scheduling()
+        self.inbox = inbox
+
+    def _report(self, report: tuple) -> None:
+        import ray
+        ray.get(self.inbox.put.remote(report))
+
+    def run(self, task: dict[str, Any]) -> dict[str, Any]:
+        """The row of ``task`` (:func:`run_episode`)."""
+        return run_episode(task, self._report)
+
+
+class _Inbox:
+    """Body of the Ray actor (no CPU slot) that holds step reports until the driver takes them."""
+
+    def __init__(self) -> None:
+        self.reports: list[tuple] = []
+
+    def put(self, report: tuple) -> None:
+        """Keep one ``(index, step, horizon, c̄)`` report."""
+        self.reports.append(report)
+
+    def take(self) -> list[tuple]:
+        """Every report kept so far, in arrival order (the inbox is then empty)."""
+        out, self.reports = self.reports, []
+        return out
+
+
+def _run_serial(tasks: list[dict[str, Any]], step: Callable[[tuple], None],
+                done: Callable[[dict[str, Any], int], None]) -> None:
+    """Every task in this process, in order."""
+    for task in tasks:
+        try:
+            row = run_episode(task, step)
+        except Exception as exc:      # whatever the episode raised: named, the cause chained
+            raise EpisodeError(f"{_describe(task)} failed: {type(exc).__name__}: {exc}",
+                               "".join(traceback.format_exception(exc))) from exc
+        done(row, task["index"])
+
+
+def _run_on_ray(tasks: list[dict[str, Any]], jobs: int, address: str | None, step: Callable[[tuple], None],
+                done: Callable[[dict[str, Any], int], None], poll_s: float = 0.2) -> None:
+    """Every task on ``jobs`` Ray worker actors (a local instance, or the cluster at ``address``).
+
+    Each worker takes the next task when it finishes one (tasks come jaw by jaw, so a worker
+    mostly reuses its rollout). Every ``poll_s`` and before each finished row, the step reports
+    in the inbox go to ``step``. Workers and inbox are killed and Ray is shut down (unless the
+    caller had initialised it) on every way out, a failed episode included."""
+    from oralscan.policy_models.fanout import ray_cluster
+    for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+        os.environ.setdefault(var, "1")     # inherited by the workers of a local instance: one core each
+    with ray_cluster(address, num_cpus=jobs) as ray:
+        slots = ray.cluster_resources().get("CPU", 0.0)
+        if slots < jobs:
+            where = "the local Ray instance" if address is None else f"the Ray cluster at {address!r}"
+            raise ValueError(f"--jobs {jobs}: {where} has only {slots:g} CPU slots")
+        inbox = ray.remote(num_cpus=0)(_Inbox).remote()
+        worker_cls = ray.remote(num_cpus=1)(_EpisodeWorker)
+        workers = [worker_cls.remote(inbox) for _ in range(min(jobs, len(tasks)))]
+        todo = list(reversed(tasks))
+        running: dict[Any, tuple[Any, dict[str, Any]]] = {}     # object ref → (worker, task)
+
+        def submit(worker: Any) -> None:
+            if todo:
+                task = todo.pop()
+                running[worker.run.remote(task)] = (worker, task)
+
+        try:
+            for worker in workers:
+                submit(worker)
+            while running:
+                ready, _ = ray.wait(list(running), num_returns=1, timeout=poll_s)
+                for report in ray.get(inbox.take.remote()):
+                    step(report)
+                for ref in ready:
+                    worker, task = running.pop(ref)
+                    try:
+                        row = ray.get(ref)
+                    except ray.exceptions.RayTaskError as exc:       # the episode raised
+                        cause = getattr(exc, "cause", None)
+                        what = f"{type(cause).__name__}: {cause}" if isinstance(cause, BaseException) else \
+                            str(exc).splitlines()[0]
+                        raise EpisodeError(f"{_describe(task)} failed in a Ray worker: {what}", str(exc)) from exc
+                    except ray.exceptions.RayError as exc:           # its worker died or was lost
+                        raise EpisodeError(f"{_describe(task)} failed: its Ray worker was lost "
+                                           f"({type(exc).__name__}: {str(exc).splitlines()[0]})", str(exc)) from exc
+                    done(row, task["index"])
+                    submit(worker)
+        finally:
+            for actor in [*workers, inbox]:
+                ray.kill(actor)
 
 
 def _row(r: EpisodeResult, task: dict[str, Any], npz: Path, mcap: Path | None) -> dict[str, Any]:
@@ -488,11 +599,15 @@ class EvalProgress:
 
 
 def evaluate(policies: list[str], settings: EvalSettings, out: Path, jobs: int = 1, mcap: bool = False,
-             command: str = "", progress: bool | EvalProgress = True) -> dict[str, Any]:
+             command: str = "", progress: bool | EvalProgress = True, address: str | None = None) -> dict[str, Any]:
     """Run every (policy, episode) pair and write the reports; returns the report dict.
 
+    ``jobs``: 1 runs the episodes in this process (no Ray), N > 1 on N Ray worker actors.
+    ``address``: None = a local Ray instance started for the run (only if ``jobs`` > 1);
+    otherwise the Ray cluster to join (``"auto"``, ``"host:port"``), used whatever ``jobs`` is.
     ``progress``: True for an :class:`EvalProgress` on stderr, False for none, or one to use
-    (its ``total`` must be the number of (policy, episode) pairs)."""
+    (its ``total`` must be the number of (policy, episode) pairs).
+    Raises :class:`EpisodeError` naming the first episode that failed."""
     out.mkdir(parents=True, exist_ok=True)
     refs = jaw_refs(settings.jaws, settings.arch)
     parsed = []
@@ -524,31 +639,10 @@ def evaluate(policies: list[str], settings: EvalSettings, out: Path, jobs: int =
         if bar is not None:
             bar.on_episode(index, f"{row['policy']} {row['jaw']}: c̄ {100 * row['avg_cov']:.1f} %, {row['termination']}")
 
-    if jobs <= 1:
-        for task in tasks:
-            done(run_episode(task, step), task["index"])
+    if jobs <= 1 and address is None:
+        _run_serial(tasks, step, done)
     else:
-        for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
-            os.environ.setdefault(var, "1")     # inherited by the spawned workers
-        ctx = mp.get_context("spawn")
-        queue = ctx.SimpleQueue()       # put() writes at once: a step is in the pipe before its row
-
-        def drain() -> None:
-            while not queue.empty():
-                step(queue.get())
-
-        with ctx.Pool(processes=jobs, initializer=_init_worker, initargs=(queue,)) as pool:
-            results = pool.imap_unordered(_indexed_episode, tasks, chunksize=1)
-            remaining = len(tasks)
-            while remaining:
-                try:
-                    index, row = results.next(timeout=0.2)
-                except mp.TimeoutError:
-                    drain()
-                    continue
-                drain()
-                done(row, index)
-                remaining -= 1
+        _run_on_ray(tasks, jobs, address, step, done)
     rows.sort(key=lambda r: ([p[0] for p in parsed].index(r["policy"]), r["episode"]))
     labels = [p[0] for p in parsed]
     agg = aggregate(rows, labels)
@@ -556,7 +650,7 @@ def evaluate(policies: list[str], settings: EvalSettings, out: Path, jobs: int =
         "command": command, "settings": asdict(settings),
         "rollout_config": to_dict(settings.rollout_config(0)),
         "policies": {label: {"kind": kind, "arg": arg} for label, kind, arg in parsed},
-        "jaws": [r.jaw_id for r in refs[:settings.episodes]], "jobs": jobs,
+        "jaws": [r.jaw_id for r in refs[:settings.episodes]], "jobs": jobs, "ray_address": address,
         "wall_time_s": time.perf_counter() - t0, "aggregate": agg, "episodes": rows,
         "paper": {"main": PAPER_MAIN, "termination": PAPER_TERMINATION},
     }
@@ -572,7 +666,8 @@ def _markdown(report: dict[str, Any], agg: dict[str, dict[str, Any]]) -> str:
              f"Jaws `{s['jaws']}` ({s['arch']}), {s['episodes']} episodes per policy, horizon T = {s['horizon']}, "
              f"τ_cov = {s['tau_cov'] * 1e3:.3f} mm, seed {s['seed']}, arm "
              f"{'MuJoCo' if s['mujoco'] else 'kinematic'}, reference spacing {s['reference_spacing'] * 1e3:.2f} mm, "
-             f"wall time {report['wall_time_s']:.0f} s on {report['jobs']} process(es).", "",
+             f"wall time {report['wall_time_s']:.0f} s on {report['jobs']} "
+             f"{'worker(s) on Ray' if report['jobs'] > 1 or report.get('ray_address') else 'process'}.", "",
              "CD in metres (L2, sum of both directed means); coverages in %; act() p95 is the worst "
              "episode's 95th-percentile policy time.", "", format_tables(agg, markdown=True), "",
              "![coverage over steps](eval_coverage.png)", "", "## Episodes", "",
@@ -598,7 +693,12 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--tau-cov", type=float, default=CoverageConfig().tau_cov,
                    help=f"coverage threshold τ_cov in m (default {CoverageConfig().tau_cov})")
     p.add_argument("--seed", type=int, default=0, help="scanner-noise seed of episode 0 (episode i: seed + i)")
-    p.add_argument("--jobs", type=int, default=1, help="parallel episode processes (default 1)")
+    p.add_argument("--jobs", type=int, default=1,
+                   help="episodes in parallel: N > 1 runs them on N Ray worker actors (default 1: in this "
+                        "process, no Ray)")
+    p.add_argument("--address", default=None,
+                   help="join this Ray cluster (auto | host:port | ray://host:10001) instead of starting a "
+                        "local one; --jobs then counts its worker slots to use")
     p.add_argument("--out", type=Path, default=Path("eval_out"), help="report folder (default eval_out)")
     p.add_argument("--mcap", action="store_true", help="write one MCAP recording per episode")
     p.add_argument("--mujoco", action="store_true", help="drive the MuJoCo world instead of the kinematic arm")
@@ -629,7 +729,10 @@ def main(argv: list[str] | None = None) -> int:
                              "choose a new --out")
         jaw_refs(args.jaws, args.arch)
         report = evaluate(args.policy, settings, args.out, jobs=args.jobs, mcap=args.mcap,
-                          command=f"oralscan-eval {argv_text}", progress=not args.quiet)
+                          command=f"oralscan-eval {argv_text}", progress=not args.quiet, address=args.address)
+    except EpisodeError as exc:
+        print(f"\noralscan-eval: {exc}\n{exc.detail}".rstrip(), file=sys.stderr)
+        return 1
     except (ValueError, PolicyError, ConfigError) as exc:
         print(f"oralscan-eval: {exc}", file=sys.stderr)
         return 2

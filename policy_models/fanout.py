@@ -39,11 +39,12 @@ def ray_cluster(address: str | None = None, num_cpus: int | None = None) -> Iter
     if ray.is_initialized():
         yield ray
         return
-    if address is None:
-        ray.init(num_cpus=num_cpus or default_workers(), include_dashboard=False, log_to_driver=False)
-    else:
-        ray.init(address=address, log_to_driver=False)
-    try:
+    try:      # shut down also when init fails half way (processes started, connection refused)
+        if address is None:
+            ray.init(address="local", num_cpus=num_cpus or default_workers(), include_dashboard=False,
+                     log_to_driver=False)   # "local": never a cluster named by RAY_ADDRESS or `ray start`
+        else:
+            ray.init(address=address, log_to_driver=False)
         yield ray
     finally:
         ray.shutdown()
