@@ -121,6 +121,33 @@ def test_a_failing_episode_in_a_ray_worker_is_named_and_ray_shuts_down(tmp_path)
     assert "failed in a Ray worker: Teeth3DSError" in lines[0] and "empty mesh" in lines[0]
 
 
+def test_sigterm_during_a_ray_run_ends_it_and_leaves_no_ray_process(tmp_path):
+    err_path = tmp_path / "eval.err"
+    with open(err_path, "w") as err:
+        proc = subprocess.Popen([sys.executable, "-m", "oralscan.policy_models.eval", "--policy", "hold", "--episodes", "2",
+                                 "--horizon", "40", "--reference-spacing", "0.002", "--jobs", "2",
+                                 "--out", str(tmp_path / "out")],
+                                stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=err, start_new_session=True)
+    try:
+        deadline = time.monotonic() + TIMEOUT_S
+        while "step 1/40" not in err_path.read_text() and proc.poll() is None and time.monotonic() < deadline:
+            time.sleep(0.2)
+        assert proc.poll() is None, err_path.read_text()
+        assert "step 1/40" in err_path.read_text(), "no decision step within the bound"
+        os.kill(proc.pid, signal.SIGTERM)            # the command only, as systemd or a shell would
+        rc = proc.wait(timeout=120)
+        gone = _group_gone(proc.pid)
+    finally:
+        try:
+            os.killpg(proc.pid, signal.SIGKILL)
+        except ProcessLookupError:
+            pass
+        proc.wait(timeout=10)
+    assert rc != 0
+    assert gone, "a Ray process outlived the terminated oralscan-eval"
+    assert not (tmp_path / "out" / "report.json").exists()
+
+
 def test_the_runtime_service_never_imports_ray(tmp_path):
     code = ("import sys, json\nimport oralscan.runtime.service, oralscan.runtime.cli\n"
             "print(json.dumps(sorted(m for m in sys.modules if m == 'ray' or m.startswith('ray.'))))")
