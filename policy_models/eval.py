@@ -28,8 +28,9 @@ printed side by side for all policies with the paper's numbers as reference rows
 ``--jobs 1`` (the default) runs the episodes one after another in this process, with no Ray.
 ``--jobs N > 1`` fans them out on Ray (:func:`~oralscan.policy_models.fanout.ray_cluster`): N
 worker actors of one CPU each, on a local Ray instance started for the run, or on an existing
-cluster joined with ``--address`` (then ``--jobs`` counts the cluster's worker slots to use and
-``--out`` must be a folder every node can write, since workers save the episode files). The rows
+cluster joined with ``--address`` (then ``--jobs`` counts the cluster's worker slots to use, every
+node needs this package installed, and ``--out`` must be a folder every node can write, since
+workers save the episode files). The rows
 are the same whichever way they ran (each episode is seeded on its own). A progress line on
 stderr moves with every decision step of every running episode (:class:`EvalProgress`; Ray
 workers report through a small inbox actor). A failing episode stops the run with an
@@ -409,8 +410,10 @@ def _run_on_ray(tasks: list[dict[str, Any]], jobs: int, address: str | None, ste
                         row = ray.get(ref)
                     except ray.exceptions.RayTaskError as exc:       # the episode raised
                         cause = getattr(exc, "cause", None)
-                        what = f"{type(cause).__name__}: {cause}" if isinstance(cause, BaseException) else \
-                            str(exc).splitlines()[0]
+                        if isinstance(cause, BaseException):
+                            what = f"{type(cause).__name__}: {cause}"
+                        else:
+                            what = str(exc).splitlines()[0]
                         raise EpisodeError(f"{_describe(task)} failed in a Ray worker: {what}", str(exc)) from exc
                     except ray.exceptions.RayError as exc:           # its worker died or was lost
                         raise EpisodeError(f"{_describe(task)} failed: its Ray worker was lost "
@@ -419,7 +422,10 @@ def _run_on_ray(tasks: list[dict[str, Any]], jobs: int, address: str | None, ste
                     submit(worker)
         finally:
             for actor in [*workers, inbox]:
-                ray.kill(actor)
+                try:
+                    ray.kill(actor)
+                except ray.exceptions.RayError:     # already gone with its node: nothing to stop
+                    pass
 
 
 def _row(r: EpisodeResult, task: dict[str, Any], npz: Path, mcap: Path | None) -> dict[str, Any]:

@@ -1,4 +1,4 @@
-"""``oralscan-eval`` progress moves with every decision step, also from its worker processes.
+"""``oralscan-eval`` progress moves with every decision step, also from its Ray worker actors.
 
 Asserts the order and number of the reports, never their timing.
 """
@@ -54,7 +54,7 @@ def test_progress_reports_every_decision_step(tmp_path):
 
 
 @pytest.mark.slow
-def test_progress_reports_every_step_from_worker_processes(tmp_path):
+def test_progress_reports_every_step_from_ray_workers(tmp_path):
     rec = Recorder(2, 4)
     report = ev.evaluate(["nbv-frontier"], _settings(2, 4), tmp_path, jobs=2, progress=rec)
     _check(rec, report, 2)
