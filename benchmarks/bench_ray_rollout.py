@@ -110,7 +110,8 @@ def main() -> None:
         raise SystemExit(f"--steps must be >= 1 and --warmup >= 0 (got {args.steps}, {args.warmup})")
     cores = sorted(os.sched_getaffinity(0))
     if not args.no_pin and len(cores) < 2:
-        raise SystemExit(f"pinning needs 2 cores, this process may use {cores}; pass --no-pin")
+        print(f"only core(s) {cores} available: the workers run unpinned")
+        args.no_pin = True
     print(f"before: {_load()}")
     with ray_cluster(args.address, num_cpus=2) as ray:
         actor = ray.remote(num_cpus=1)(EnvWorker)
