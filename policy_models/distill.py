@@ -15,7 +15,11 @@ raw action from exactly that state (:class:`~.baselines.planned_teacher.PlannedT
 closed-loop: it takes the farthest pose of its plan within one action of the measured pose, and
 re-plans when the arm does not follow) — and the student (the paper's network,
 :class:`~.network.ActorCritic`; the actor's mean regresses the labels, MSE) refits on everything
-gathered so far. After each round ``validation_episodes`` episodes on the *validation* jaws (the
+gathered so far: in the first ``encoder_rounds`` rounds the whole network for ``epochs`` passes
+(≈ 13–40 ms of CPU per sample here, so only a few hundred steps fit the budget), then in every
+round the MLPs alone for ``head_epochs`` passes on the pooled voxel features of the encoder as it
+stands, cached (the encoder frozen from round ``encoder_rounds`` on; ≈ 3 ms per sample to encode
+once, microseconds per sample and pass after that). After each round ``validation_episodes`` episodes on the *validation* jaws (the
 last ``validation_jaws`` training seeds of each arch, never collected from; held-out jaws are never
 touched) run with the student alone (β = 0), their teacher labels giving the validation MSE.
 
@@ -71,7 +75,14 @@ class DistillConfig:
     rounds: int = param(5, lo=1, hi=100, doc="rounds, the teacher-driven round 0 included")
     episodes: int = param(16, lo=1, hi=10_000, doc="collected episodes per round")
     beta_decay: float = param(0.5, lo=0.0, hi=1.0, doc="β_r = beta_decay^r: chance the teacher's action is executed")
-    epochs: int = param(3, lo=1, hi=1000, doc="passes over all data so far after each round")
+    epochs: int = param(3, lo=1, hi=1000, doc="passes of the whole network over all data so far after each round")
+    encoder_rounds: int = param(2, lo=1, hi=100,
+                                doc="rounds whose fit trains the whole network; later rounds keep the voxel "
+                                    "encoder (convolutions, BatchNorm) frozen and fit only the MLPs")
+    head_epochs: int = param(60, lo=0, hi=100_000,
+                             doc="passes of the MLPs alone over all data so far after each round, on the frozen "
+                                 "encoder's cached features")
+    head_batch_size: int = param(128, lo=2, hi=65_536, doc="minibatch size of the MLP-only fit")
     batch_size: int = param(32, lo=2, hi=4096, doc="minibatch size")
     learning_rate: float = param(1e-3, lo=1e-6, hi=1.0, doc="Adam learning rate")
     validation_episodes: int = param(4, lo=0, hi=1000, doc="student-only episodes on validation jaws per round")
@@ -348,6 +359,46 @@ def validation_mse(actor: torch.nn.Module, data: dict[str, np.ndarray], batch: i
     return err / len(data["labels"])
 
 
+def encode(net: torch.nn.Module, states: np.ndarray, batch: int = 32) -> np.ndarray:
+    """(N, 512) float32 pooled voxel features of (N, 51, 55, 30) uint8 states (eval mode)."""
+    net.eval()
+    out = []
+    with torch.inference_mode():
+        for i in range(0, len(states), batch):
+            out.append(net.pool(net.voxel_encoder(_memory_input(states[i:i + batch]))).flatten(1).numpy())
+    return np.concatenate(out) if out else np.zeros((0, 512), np.float32)
+
+
+def head_parameters(net: torch.nn.Module) -> list[torch.nn.Parameter]:
+    """The MLPs' parameters (everything after the pooled voxel features)."""
+    return [p for m in (net.voxel_mlp, net.proprio_mlp, net.fusion, net.head) for p in m.parameters()]
+
+
+def fit_head(net: torch.nn.Module, opt: torch.optim.Optimizer, feats: np.ndarray, proprio: np.ndarray,
+             labels: np.ndarray, epochs: int, batch_size: int, seed: int, on_epoch=None) -> list[float]:
+    """Regress the MLPs (voxel MLP, proprioception MLP, fusion, head) onto ``labels`` (MSE) from
+    cached pooled voxel ``feats`` (N, 512): the encoder is not touched. Returns the mean loss per
+    epoch; ``on_epoch(done, total)`` after each."""
+    gen = torch.Generator().manual_seed(seed)
+    f, p, y = torch.from_numpy(feats), torch.from_numpy(proprio), torch.from_numpy(labels)
+    losses = []
+    for e in range(epochs):
+        order = torch.randperm(len(y), generator=gen)
+        acc = 0.0
+        for i in range(0, len(y), batch_size):
+            idx = order[i:i + batch_size]
+            z = torch.cat([net.voxel_mlp(f[idx]), net.proprio_mlp(p[idx])], dim=1)
+            loss = torch.nn.functional.mse_loss(net.head(net.fusion(z)), y[idx])
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+            acc += loss.item() * len(idx)
+        losses.append(acc / max(len(y), 1))
+        if on_epoch is not None:
+            on_epoch(e + 1, epochs)
+    return losses
+
+
 # ------------------------------------------------------------------------------------ run
 def _summary(rows: list[dict]) -> dict[str, float]:
     if not rows:
@@ -390,7 +441,7 @@ def distill(cfg: DistillConfig, out: Path, progress: bool = True, address: str |
     cfg_dict = to_dict(cfg)
     cfg_file = out / "distill_config.json"
     if cfg_file.exists():     # a resume may change the schedule ahead; anything else makes another run
-        free = ("rounds", "epochs", "workers")
+        free = ("rounds", "epochs", "workers", "encoder_rounds", "head_epochs", "head_batch_size")
         same = {k: v for k, v in json.loads(cfg_file.read_text(encoding="utf-8")).items() if k not in free}
         if same != {k: v for k, v in json.loads(json.dumps(cfg_dict)).items() if k not in free}:
             raise ConfigError(f"{out} holds a run with another configuration ({cfg_file}); use a new --out "
@@ -398,6 +449,8 @@ def distill(cfg: DistillConfig, out: Path, progress: bool = True, address: str |
     cfg_file.write_text(json.dumps(cfg_dict, indent=1), encoding="utf-8")
     model = ActorCritic(NetworkConfig(in_channels=cfg.env.channels))
     opt = torch.optim.Adam(model.actor.parameters(), lr=cfg.learning_rate)
+    opt_head = torch.optim.Adam(head_parameters(model.actor.net), lr=cfg.learning_rate)
+    feats: list[np.ndarray] = []          # cached encoder features per round (frozen-encoder rounds)
     records_file = out / "rounds.jsonl"
     records = [json.loads(x) for x in records_file.read_text(encoding="utf-8").splitlines()] \
         if records_file.exists() else []
@@ -406,7 +459,9 @@ def distill(cfg: DistillConfig, out: Path, progress: bool = True, address: str |
     if records:
         saved = torch.load(ckpt, weights_only=False)
         model.actor.load_state_dict(saved["actor"])
-        opt.load_state_dict(torch.load(state, weights_only=False))
+        opts = torch.load(state, weights_only=False)
+        opt.load_state_dict(opts["network"])
+        opt_head.load_state_dict(opts["head"])
     model.actor.eval()
     data = [_load_round(out / "data" / f"round_{r:02d}.npz") for r in range(len(records))]
     bar = _Progress(progress)
@@ -417,22 +472,48 @@ def distill(cfg: DistillConfig, out: Path, progress: bool = True, address: str |
         for r in range(len(records), cfg.rounds):
             tr = time.perf_counter()
             tasks = round_tasks(cfg, r)
-            new, rows = run_episodes(
-                pool, model.actor if r > 0 else None, tasks,
-                on_episode=lambda s, d, n: bar.line(
-                    f"round {r}/{cfg.rounds - 1} collect {d}/{n} episodes (β {s['beta']:.2f}; last: {s['arch']} "
-                    f"jaw {s['jaw_seed']} c̄ {s['c_bar']:.3f} q10 {s['q10']:.3f})", True),
-                on_step=lambda k: bar.line(f"round {r}/{cfg.rounds - 1} collect, decision {k}"))
-            np.savez_compressed(out / "data" / f"round_{r:02d}.npz", **new)
+            saved_round = out / "data" / f"round_{r:02d}.npz"
+            rows_file = out / "data" / f"round_{r:02d}.episodes.json"
+            if saved_round.exists():                   # collected before an interrupted fit
+                new = _load_round(saved_round)
+                rows = json.loads(rows_file.read_text(encoding="utf-8")) if rows_file.exists() else []
+                bar.line(f"round {r}/{cfg.rounds - 1}: {len(new['labels'])} samples already collected", True)
+            else:
+                new, rows = run_episodes(
+                    pool, model.actor if r > 0 else None, tasks,
+                    on_episode=lambda s, d, n: bar.line(
+                        f"round {r}/{cfg.rounds - 1} collect {d}/{n} episodes (β {s['beta']:.2f}; last: {s['arch']} "
+                        f"jaw {s['jaw_seed']} c̄ {s['c_bar']:.3f} q10 {s['q10']:.3f})", True),
+                    on_step=lambda k: bar.line(f"round {r}/{cfg.rounds - 1} collect, decision {k}"))
+                with open(saved_round.with_suffix(".part"), "wb") as f:     # a kill never leaves half a file
+                    np.savez_compressed(f, **new)
+                os.replace(saved_round.with_suffix(".part"), saved_round)
+                rows_file.write_text(json.dumps(rows), encoding="utf-8")
             data.append(new)
             collect_s = time.perf_counter() - tr
-            allx = {k: np.concatenate([d[k] for d in data]) for k in ("states", "proprio", "labels")}
             tf = time.perf_counter()
-            losses = fit(model.actor, opt, allx, cfg.epochs, cfg.batch_size, cfg.seed + r,
-                         on_batch=lambda d, n: bar.line(f"round {r}/{cfg.rounds - 1} fit {d}/{n} batches "
-                                                        f"on {len(allx['labels'])} samples"))
+            losses: list[float] = []
+            if r < cfg.encoder_rounds:
+                allx = {k: np.concatenate([d[k] for d in data]) for k in ("states", "proprio", "labels")}
+                losses = fit(model.actor, opt, allx, cfg.epochs, cfg.batch_size, cfg.seed + r,
+                             on_batch=lambda d, n: bar.line(f"round {r}/{cfg.rounds - 1} fit {d}/{n} batches "
+                                                            f"on {len(allx['labels'])} samples"))
+                del allx
+                feats = []                                # the encoder changed: features are stale
+            head_losses: list[float] = []
+            if cfg.head_epochs:
+                net = model.actor.net
+                for k in range(len(feats), len(data)):
+                    bar.line(f"round {r}/{cfg.rounds - 1} encode round {k} ({len(data[k]['labels'])} samples)", True)
+                    feats.append(encode(net, data[k]["states"]))
+                head_losses = fit_head(net, opt_head, np.concatenate(feats),
+                                       np.concatenate([d["proprio"] for d in data]),
+                                       np.concatenate([d["labels"] for d in data]), cfg.head_epochs,
+                                       cfg.head_batch_size, cfg.seed + 1000 + r,
+                                       on_epoch=lambda d, n: bar.line(f"round {r}/{cfg.rounds - 1} head fit "
+                                                                      f"{d}/{n} epochs"))
+                model.actor.eval()
             fit_s = time.perf_counter() - tf
-            del allx
             val_data, val_rows = ({"labels": np.zeros((0, 6))}, [])
             if cfg.validation_episodes and cfg.validation_jaws:
                 val_data, val_rows = run_episodes(
@@ -441,11 +522,12 @@ def distill(cfg: DistillConfig, out: Path, progress: bool = True, address: str |
             with torch.no_grad():
                 model.actor.log_std.fill_(math.log(cfg.std_after))
             save_checkpoint(ckpt, model, cfg_dict, f"distill-round{r}-{sum(len(d['labels']) for d in data)}samples")
-            torch.save(opt.state_dict(), state)
+            torch.save({"network": opt.state_dict(), "head": opt_head.state_dict()}, state)
             rec = {"round": r, "beta": tasks[0]["beta"], "new_samples": int(len(new["labels"])),
                    "samples": int(sum(len(d["labels"]) for d in data)), "driver": _summary(rows),
-                   "teacher_share": float(np.mean([x["teacher_share"] for x in rows])),
-                   "train_mse": losses, "validation": {**_summary(val_rows), "mse": validation_mse(model.actor, val_data)
+                   "teacher_share": float(np.mean([x["teacher_share"] for x in rows])) if rows else float("nan"),
+                   "train_mse": losses, "head_mse": head_losses[-1:] and [head_losses[0], head_losses[-1]],
+                   "validation": {**_summary(val_rows), "mse": validation_mse(model.actor, val_data)
                                                        if len(val_data["labels"]) else float("nan"),
                                                        "episodes": val_rows},
                    "collect_s": round(collect_s, 1), "fit_s": round(fit_s, 1),
@@ -455,7 +537,7 @@ def distill(cfg: DistillConfig, out: Path, progress: bool = True, address: str |
                 f.write(json.dumps(rec) + "\n")
             v = rec["validation"]
             bar.line(f"round {r}/{cfg.rounds - 1} done: {rec['samples']} samples, driver c̄ {rec['driver']['c_bar']:.3f}, "
-                     f"train MSE {losses[-1]:.4f}, validation MSE {v['mse']:.4f} c̄ {v['c_bar']:.3f} "
+                     f"train MSE {(head_losses or losses)[-1]:.4f}, validation MSE {v['mse']:.4f} c̄ {v['c_bar']:.3f} "
                      f"q10 {v['q10']:.3f} success {v['success']:.2f} ({collect_s:.0f} s collect, {fit_s:.0f} s fit)",
                      True)
     if export and records:
@@ -472,7 +554,7 @@ def plot_rounds(records: list[dict], png: Path) -> Path:
     import matplotlib.pyplot as plt
     r = [x["round"] for x in records]
     fig, (a, b) = plt.subplots(1, 2, figsize=(10, 4))
-    a.plot(r, [x["train_mse"][-1] for x in records], "o-", label="train MSE (last epoch)")
+    a.plot(r, [(x.get("head_mse") or x["train_mse"])[-1] for x in records], "o-", label="train MSE (last epoch)")
     a.plot(r, [x["validation"]["mse"] for x in records], "s-", label="validation MSE (student-driven)")
     a.set_xlabel("round")
     a.legend()

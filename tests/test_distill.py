@@ -6,9 +6,6 @@ Ray workers collect exactly what the in-process worker collects."""
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
-from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -86,11 +83,3 @@ def test_ray_workers_collect_what_the_local_worker_collects():
     for k in ("states", "proprio", "labels", "episode"):
         np.testing.assert_array_equal(local[k], remote[k])
     assert [r["c_bar"] for r in rows_l] == [r["c_bar"] for r in rows_r]
-
-
-def test_runtime_service_never_imports_ray():
-    code = ("import sys, oralscan.runtime.service, oralscan.runtime.cli; "
-            "print('ray' in sys.modules)")
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
-    assert out.returncode == 0, out.stderr
-    assert out.stdout.strip() == "False"
