@@ -52,6 +52,8 @@ from oralscan.runtime.session import SessionConfig
 from oralscan.sim_twin.coverage import CoverageConfig
 from oralscan.sim_twin.jaws import HELD_OUT_SEEDS, TRAIN_SEEDS, generate_jaw
 from oralscan.sim_twin.metrics import chamfer_distance, episode_metrics
+from oralscan.sim_twin.calibrated import (TwinCalibration, calibrate_twin, calibration_errors, injection_sites,
+                                          scan_errors)
 from oralscan.sim_twin.pose_errors import PerturbedRollout, PoseErrorConfig, SurfaceFit
 from oralscan.sim_twin.rollout import RolloutConfig
 
@@ -81,7 +83,26 @@ axis): it shows how much of the observable part the scan-end joint-bias anchor r
 _JOINT1_BIASES = sorted({e.joint_bias[0] for e in ERRORS.values() if e.joint_bias[0] != 0.0})
 """rad, the joint-1 biases of the table's errors: the part of a joint bias no correction can see."""
 
+CALIBRATED = [name for name in ERRORS if name != "joint bias ±1 mrad, joints 2–7"]
+"""The errors run through calibrate-then-scan (:mod:`oralscan.sim_twin.calibrated`): the twin is
+calibrated with ``oralscan-calibrate``'s collect and solve under the error's calibration part, and
+the scan integrates with the solved mount and base under its scan part."""
+
+PROTOCOLS = ("scan", "calibrated")
+"""``scan``: the error injected after calibration (the runtime has the true mount and base: the
+stress test); ``calibrated``: calibrate-then-scan, the headline protocol."""
+
 _ROLLOUT: dict[int, PerturbedRollout] = {}
+_CALIBRATION: dict[tuple, TwinCalibration] = {}
+
+
+def twin_calibration(errors: PoseErrorConfig, kinematics) -> TwinCalibration:
+    """The bench calibration under ``errors``' calibration part (cached per process: it does
+    not depend on the scanned jaw)."""
+    key = (calibration_errors(errors), errors.handeye_translation, errors.handeye_rotation)
+    if key not in _CALIBRATION:
+        _CALIBRATION[key] = calibrate_twin(kinematics, errors)
+    return _CALIBRATION[key]
 
 
 def _rollout(seed: int) -> PerturbedRollout:
@@ -92,14 +113,24 @@ def _rollout(seed: int) -> PerturbedRollout:
     return _ROLLOUT[seed]
 
 
-def run_condition(task: tuple[int, str, bool, dict]) -> dict:
-    """One episode: (jaw seed, error name or "perfect", corrected?, RegistrationConfig overrides)."""
-    seed, name, corrected, overrides = task
+def run_condition(task: tuple) -> dict:
+    """One episode: (jaw seed, error name or "perfect", corrected?, RegistrationConfig overrides
+    [, protocol: "scan" (default) | "calibrated"])."""
+    t0 = time.perf_counter()
+    seed, name, corrected, overrides = task[:4]
+    protocol = task[4] if len(task) > 4 else "scan"
+    if protocol not in PROTOCOLS:
+        raise ValueError(f"protocol {protocol!r}: choose one of {PROTOCOLS}")
     ro = _rollout(seed)
     errors = PoseErrorConfig() if name == "perfect" else ERRORS[name]
     corrector = PoseCorrector(RegistrationConfig(enabled=True, **overrides)) if corrected else None
     policy = DenseSweepPolicy(ro.jaw, ro.T_world_jaw, ro.cfg.workspace, ro.kinematics)
-    ep = ro.run_perturbed(policy, errors, corrector, seed=0)
+    cal = None
+    if protocol == "calibrated":
+        cal = twin_calibration(errors, ro.kinematics)
+        ep = ro.run_perturbed(policy, scan_errors(errors), corrector, seed=0, calibration=cal.runtime)
+    else:
+        ep = ro.run_perturbed(policy, errors, corrector, seed=0)
     m = ep.result.metrics
     recon = ep.result.reconstruction
     R, t = ro.T_world_jaw[:3, :3], ro.T_world_jaw[:3, 3]
@@ -107,8 +138,12 @@ def run_condition(task: tuple[int, str, bool, dict]) -> dict:
     fitted, _ = surface.fit(recon)
     ma = episode_metrics(fitted, ro.reference, [m.avg_coverage], m.horizon, ro.cfg.coverage.tau_cov)
     surf = ep.log.surface_errors("used")
-    turned = {str(b): joint1_turned_cd(ro, recon, b) for b in _JOINT1_BIASES} if name == "perfect" and not corrected else {}
-    return dict(jaw=seed, error=name, corrected=corrected, cd=m.chamfer, cov=m.avg_coverage,
+    turned = ({str(b): joint1_turned_cd(ro, recon, b) for b in _JOINT1_BIASES}
+              if name == "perfect" and not corrected and protocol == "scan" else {})
+    return dict(jaw=seed, error=name, corrected=corrected, protocol=protocol, cd=m.chamfer, cov=m.avg_coverage,
+                calibration=None if cal is None else dict(
+                    X_error=list(cal.X_error), base_error=list(cal.base_error), surface_rms=cal.surface_rms,
+                    n_views=cal.n_views),
                 cd_joint1_turned=turned,
                 cd_aligned=ma.chamfer, cov_aligned=ma.avg_coverage,
                 trueness=float(surface.distances(recon).mean()),
@@ -129,7 +164,8 @@ def run_condition(task: tuple[int, str, bool, dict]) -> dict:
                 stamp_established=bool(corrector.stamp_established) if corrector else False,
                 skipped=int(sum(not r.integrate for r in ep.log.reports)) if corrector else 0,
                 rejected=dict(corrector.rejected) if corrector else {},
-                times=[r.elapsed_s for r in ep.log.reports] if corrector else [])
+                times=[r.elapsed_s for r in ep.log.reports] if corrector else [],
+                wall_s=time.perf_counter() - t0)
 
 
 def joint1_turned_cd(ro: PerturbedRollout, reconstruction: np.ndarray, bias: float) -> float:
@@ -149,60 +185,168 @@ def _mean(rows: list[dict], key: str) -> float:
     return float(np.mean([r[key] for r in rows]))
 
 
-def table(rows: list[dict]) -> str:
-    """The markdown results table (means over jaws) and the removal fractions."""
-    by = {}
+def _sites(name: str, protocol: str) -> str:
+    """'calibration / scan': what of error ``name`` acts where under ``protocol``."""
+    errors = PoseErrorConfig() if name == "perfect" else ERRORS[name]
+    if protocol == "calibrated":
+        return " / ".join(injection_sites(errors))
+    cal, scan = injection_sites(errors)
+    scan = ", ".join(([] if cal == "—" or "prior mount" not in cal else ["hand-eye"])
+                     + ([] if scan == "—" else [scan])) or "—"
+    return f"— (true mount and base) / {scan}"
+
+
+def _removed(raw: float, cor: float, base: float) -> str:
+    deg = raw - base
+    return f"{100 * (raw - cor) / deg:.0f} %" if abs(deg) > 1e-7 else "n/a (no degradation)"
+
+
+def _group(rows: list[dict]) -> dict[tuple[str, str, bool], list[dict]]:
+    by: dict[tuple[str, str, bool], list[dict]] = {}
     for r in rows:
-        by.setdefault((r["error"], r["corrected"]), []).append(r)
-    perfect = by[("perfect", False)]
-    p_cd, p_cda = _mean(perfect, "cd"), _mean(perfect, "cd_aligned")
-    head = ("| injected error | poses | CD (mm) | Avg. Cov. | CD fitted (mm) | Avg. Cov. fitted | trueness / fitted (µm) "
-            "| surface error median / p95 (mm) | CD degradation removed (world / fitted) |\n"
-            "|---|---|---|---|---|---|---|---|---|")
+        by.setdefault((r.get("protocol", "scan"), r["error"], r["corrected"]), []).append(r)
+    return by
+
+
+def table(rows: list[dict]) -> str:
+    """The markdown results table (means over jaws) and the removal fractions: the
+    calibrate-then-scan rows first (the headline), then the errors injected after calibration
+    (the stress test). Degradation is always against the perfect-pose scan (true mount and base)."""
+    by = _group(rows)
+    perfect = by[("scan", "perfect", False)]
+    p_cd, p_cda, p_tr = _mean(perfect, "cd"), _mean(perfect, "cd_aligned"), _mean(perfect, "trueness")
+    head = ("| protocol | injected error | injected in: calibration / scan | poses | CD (mm) | Avg. Cov. | CD fitted (mm) "
+            "| Avg. Cov. fitted | trueness / fitted (µm) | surface error median / p95 (mm) "
+            "| CD degradation removed (world / fitted) | trueness error removed |\n"
+            "|---|---|---|---|---|---|---|---|---|---|---|---|")
     lines = [head]
 
-    def row(err: str, label: str, rs: list[dict], removed: str = "") -> None:
-        lines.append(f"| {err} | {label} | {_mean(rs, 'cd') * 1e3:.4f} | {_mean(rs, 'cov'):.4f} | "
-                     f"{_mean(rs, 'cd_aligned') * 1e3:.4f} | {_mean(rs, 'cov_aligned'):.4f} | "
-                     f"{_mean(rs, 'trueness') * 1e6:.1f} / {_mean(rs, 'trueness_fitted') * 1e6:.1f} | {_mean(rs, 'surface_error_median') * 1e3:.3f} / "
-                     f"{_mean(rs, 'surface_error_p95') * 1e3:.3f} | {removed} |")
+    labels = {"calibrated": "calibrate-then-scan", "scan": "after calibration", "perfect": "perfect"}
 
-    row("none", "perfect", perfect)
-    if ("perfect", True) in by:
-        pc = by[("perfect", True)]
-        row("none", "perfect + correction", pc,
+    def row(proto: str, err: str, label: str, rs: list[dict], removed: str = "", true_removed: str = "") -> None:
+        name = "none" if err == "perfect" else err
+        where = "— (true mount and base) / —" if proto == "perfect" else _sites(err, proto)
+        lines.append(f"| {labels[proto]} | {name} | {where} | {label} | {_mean(rs, 'cd') * 1e3:.4f} | {_mean(rs, 'cov'):.4f} | "
+                     f"{_mean(rs, 'cd_aligned') * 1e3:.4f} | {_mean(rs, 'cov_aligned'):.4f} | "
+                     f"{_mean(rs, 'trueness') * 1e6:.1f} / {_mean(rs, 'trueness_fitted') * 1e6:.1f} | "
+                     f"{_mean(rs, 'surface_error_median') * 1e3:.3f} / "
+                     f"{_mean(rs, 'surface_error_p95') * 1e3:.3f} | {removed} | {true_removed} |")
+
+    row("perfect", "perfect", "perfect", perfect)
+    if ("scan", "perfect", True) in by:
+        pc = by[("scan", "perfect", True)]
+        row("perfect", "perfect", "perfect + correction", pc,
             f"change {100 * (_mean(pc, 'cd') / p_cd - 1):+.2f} % / {100 * (_mean(pc, 'cd_aligned') / p_cda - 1):+.2f} %")
-    for name in ERRORS:
-        if (name, False) not in by:
-            continue
-        raw, cor = by[(name, False)], by.get((name, True))
-        row(name, "kinematic (no correction)", raw)
-        if cor:
-            fr = []
-            for key, base in (("cd", p_cd), ("cd_aligned", p_cda)):
-                deg = _mean(raw, key) - base
-                fr.append(f"{100 * (_mean(raw, key) - _mean(cor, key)) / deg:.0f} %" if abs(deg) > 1e-7 else "n/a (no degradation)")
-            b1 = ERRORS[name].joint_bias[0]
-            if b1 != 0.0:                          # every perfect row holds each of _JOINT1_BIASES
-                turned = float(np.mean([r["cd_joint1_turned"][str(b1)] for r in perfect]))
-                reach = 100 * (_mean(raw, "cd") - turned) / (_mean(raw, "cd") - p_cd)
-                fr[0] += f" (≤ {reach:.0f} % reachable: the joint-1 turn, {turned * 1e3:.4f} mm)"
-            row(name, "corrected", cor, " / ".join(fr))
+    for proto in ("calibrated", "scan"):
+        for name in (["perfect"] + CALIBRATED if proto == "calibrated" else list(ERRORS)):
+            if (proto, name, False) not in by:
+                continue
+            raw, cor = by[(proto, name, False)], by.get((proto, name, True))
+            row(proto, name, "kinematic (no correction)", raw,
+                f"degradation {(_mean(raw, 'cd') - p_cd) * 1e3:+.4f} mm" if name == "perfect" else "")
+            if cor:
+                fr = [_removed(_mean(raw, k), _mean(cor, k), base) for k, base in (("cd", p_cd), ("cd_aligned", p_cda))]
+                b1 = ERRORS[name].joint_bias[0] if name != "perfect" else 0.0
+                if b1 != 0.0 and proto == "scan":      # every perfect row holds each of _JOINT1_BIASES
+                    turned = float(np.mean([r["cd_joint1_turned"][str(b1)] for r in perfect]))
+                    reach = 100 * (_mean(raw, "cd") - turned) / (_mean(raw, "cd") - p_cd)
+                    fr[0] += f" (≤ {reach:.0f} % reachable: the joint-1 turn, {turned * 1e3:.4f} mm)"
+                if name == "perfect":
+                    fr = [f"change {100 * (_mean(cor, 'cd') / p_cd - 1):+.2f} %",
+                          f"{100 * (_mean(cor, 'cd_aligned') / p_cda - 1):+.2f} % against perfect"]
+                row(proto, name, "corrected", cor, " / ".join(fr),
+                    _removed(_mean(raw, "trueness"), _mean(cor, "trueness"), p_tr) if name != "perfect" else "")
     return "\n".join(lines)
+
+
+GOALS = {"hand-eye 0.71 mm, 0.54°": "cd", "joint bias ±1 mrad": "cd", "stamp offset −20 ms": "cd",
+         "drift 0.12 mm/s, 0.58 mrad/s": "cd", "all of the above": "cd", "jitter 0.1 mm, 1 mrad": "trueness"}
+"""Issue 24's goals under calibrate-then-scan: ≥ 80 % of the world-CD degradation removed (``cd``)
+or ≥ 40 % of the trueness error (``trueness``); plus perfect poses + correction within 2 % of CD."""
+
+
+def goals(rows: list[dict]) -> str:
+    """The goals of issue 24 against the rows (markdown table): measured value, bound, met?"""
+    by = _group(rows)
+    perfect = by[("scan", "perfect", False)]
+    base = {"cd": _mean(perfect, "cd"), "trueness": _mean(perfect, "trueness")}
+    lines = ["| goal (calibrate-then-scan) | measured | bound | met |", "|---|---|---|---|"]
+    if ("scan", "perfect", True) in by:
+        ch = 100 * (_mean(by[("scan", "perfect", True)], "cd") / base["cd"] - 1)
+        lines.append(f"| perfect poses + correction: CD change | {ch:+.2f} % | ≤ 2 % | {'yes' if abs(ch) <= 2 else 'no'} |")
+    for name, key in GOALS.items():
+        if ("calibrated", name, True) not in by or ("calibrated", name, False) not in by:
+            continue
+        raw, cor = _mean(by[("calibrated", name, False)], key), _mean(by[("calibrated", name, True)], key)
+        deg = raw - base[key]
+        what = "world-CD degradation removed" if key == "cd" else "trueness error removed"
+        bound = 80.0 if key == "cd" else 40.0
+        if deg <= 1e-7:
+            lines.append(f"| {name}: {what} | n/a: no degradation left ({deg * (1e3 if key == 'cd' else 1e6):+.4g} "
+                         f"{'mm' if key == 'cd' else 'µm'}; corrected {100 * (cor / base[key] - 1):+.2f} % against "
+                         f"perfect) | ≥ {bound:.0f} % | n/a |")
+            continue
+        pct = 100 * (raw - cor) / deg
+        unit = 1e3 if key == "cd" else 1e6
+        lines.append(f"| {name}: {what} | {pct:.0f} % (degradation {deg * unit:.4g} {'mm' if key == 'cd' else 'µm'}) "
+                     f"| ≥ {bound:.0f} % | {'yes' if pct >= bound else 'no'} |")
+    return "\n".join(lines)
+
+
+def per_jaw(rows: list[dict]) -> str:
+    """Per calibrate-then-scan condition, the world-CD degradation removed on each jaw (and the
+    trueness error removed for jitter), in the jaws' order."""
+    by = _group(rows)
+    perfect = {r["jaw"]: r for r in by[("scan", "perfect", False)]}
+    lines = []
+    for name in ["perfect"] + CALIBRATED:
+        raw = {r["jaw"]: r for r in by.get(("calibrated", name, False), [])}
+        cor = {r["jaw"]: r for r in by.get(("calibrated", name, True), [])}
+        jaws = [j for j in perfect if j in raw and j in cor]
+        if not jaws:
+            continue
+        key = "trueness" if name.startswith("jitter") else "cd"
+        if name == "perfect":
+            vals = [f"{100 * (cor[j]['cd'] / perfect[j]['cd'] - 1):+.2f}" for j in jaws]
+            lines.append(f"calibrated, no errors + correction (world CD change vs perfect, %): {', '.join(vals)}")
+            continue
+        vals = [_removed(raw[j][key], cor[j][key], perfect[j][key]).replace(" %", "") for j in jaws]
+        lines.append(f"{name} ({'trueness' if key == 'trueness' else 'world CD'} degradation removed, %): "
+                     + ", ".join(vals))
+    return "\n".join(lines)
+
+
+def calibrations(rows: list[dict]) -> str:
+    """Per calibrate-then-scan condition, what the bench calibration produced (the same on every jaw)."""
+    seen = {}
+    for r in rows:
+        if r.get("calibration") and r["error"] not in seen:
+            seen[r["error"]] = r["calibration"]
+    out = []
+    for name in ["perfect"] + CALIBRATED:
+        c = seen.get(name)
+        if c is None:
+            continue
+        out.append(f"calibration for {'no errors' if name == 'perfect' else name}: {c['n_views']} views, surface RMS "
+                   f"{c['surface_rms'] * 1e6:.2f} µm; X vs true mount {c['X_error'][0] * 1e6:.1f} µm, "
+                   f"{c['X_error'][1] * 1e3:.3f} mrad; base vs true {c['base_error'][0] * 1e6:.1f} µm, "
+                   f"{c['base_error'][1] * 1e3:.3f} mrad")
+    return "\n".join(out)
 
 
 def anchors(rows: list[dict]) -> str:
     """Per corrected condition: which scan-end anchor model was applied on how many jaws, and
     the scan-end solve's wall time (median, max over the jaws)."""
     lines = []
-    for name in ["perfect"] + list(ERRORS):
-        rs = [r for r in rows if r["error"] == name and r["corrected"]]
-        if not rs:
-            continue
-        models = Counter("none" if r["anchor"] is None else r["anchor"]["model"] for r in rs)
-        t = [r["anchor"]["elapsed_s"] for r in rs if r["anchor"] is not None]
-        lines.append(f"{name}: anchor " + ", ".join(f"{k} {v}/{len(rs)}" for k, v in sorted(models.items()))
-                     + (f"; solve median {np.median(t) * 1e3:.1f} ms, max {max(t) * 1e3:.1f} ms" if t else ""))
+    for proto in PROTOCOLS:
+        for name in ["perfect"] + list(ERRORS):
+            rs = [r for r in rows if r["error"] == name and r["corrected"] and r.get("protocol", "scan") == proto]
+            if not rs:
+                continue
+            models = Counter("none" if r["anchor"] is None else r["anchor"]["model"] for r in rs)
+            t = [r["anchor"]["elapsed_s"] for r in rs if r["anchor"] is not None]
+            lines.append(f"{proto} / {name}: anchor " + ", ".join(f"{k} {v}/{len(rs)}" for k, v in sorted(models.items()))
+                         + (f"; solve median {np.median(t) * 1e3:.1f} ms, max {max(t) * 1e3:.1f} ms" if t else ""))
     return "\n".join(lines)
 
 
@@ -309,36 +453,63 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--conditions", default=None,
                     help="with --table: comma-separated error names to run (substrings of the table's names, "
                          "'perfect' included); default all")
+    ap.add_argument("--protocols", default="calibrated,scan",
+                    help="with --table: comma-separated protocols: calibrated (calibrate-then-scan, the headline), "
+                         "scan (errors injected after calibration, the stress test); the perfect-pose rows always run")
+    ap.add_argument("--from-rows", type=Path, default=None,
+                    help="print the tables of a finished (or interrupted) run's rows.json instead of running")
     ap.add_argument("--baseline", type=Path, default=None,
                     help="another registration.py to compare the cost with (replayed inputs, interleaved)")
     ap.add_argument("--replay", type=int, default=3, help="replays of the recorded inputs for --baseline")
     a = ap.parse_args(argv)
+    if a.from_rows is not None:
+        rows = json.loads(a.from_rows.read_text())
+        print("\n\n".join(x for x in (table(rows), goals(rows), calibrations(rows), per_jaw(rows), anchors(rows)) if x))
+        return 0
     overrides = json.loads(a.reg)
     seeds = (HELD_OUT_SEEDS if a.jaw_set == "held-out" else TRAIN_SEEDS)[:a.jaws]
     if a.table:
-        conds = [("perfect", False), ("perfect", True)] + [(n, c) for n in ERRORS for c in (False, True)]
+        protocols = [p.strip() for p in a.protocols.split(",") if p.strip()]
+        bad = [p for p in protocols if p not in PROTOCOLS]
+        if bad:
+            ap.error(f"--protocols {a.protocols!r}: {bad} not among {list(PROTOCOLS)}")
+        conds = [("perfect", False, "scan"), ("perfect", True, "scan")]
+        if "calibrated" in protocols:
+            conds += [(n, c, "calibrated") for n in ["perfect"] + CALIBRATED for c in (False, True)]
+        if "scan" in protocols:
+            conds += [(n, c, "scan") for n in ERRORS for c in (False, True)]
         if a.conditions is not None:
             want = [w.strip() for w in a.conditions.split(",") if w.strip()]
-            conds = [(n, c) for n, c in conds if n == "perfect" or any(w in n for w in want)]
+            conds = [(n, c, p) for n, c, p in conds if n == "perfect" or any(w in n for w in want)]
     else:
-        conds = [("all of the above", True)]
-    tasks = [(s, n, c, overrides) for s in seeds for n, c in conds]
+        conds = [("all of the above", True, "scan")]
+    tasks = [(s, n, c, overrides, p) for s in seeds for n, c, p in conds]
+    rows: list[dict] = []
+
+    def save() -> None:
+        if a.out is not None and a.table:
+            a.out.mkdir(parents=True, exist_ok=True)
+            (a.out / "rows.json").write_text(json.dumps(rows))
+
     if a.jobs > 1:
         with mp.get_context("spawn").Pool(a.jobs) as pool:
-            rows = pool.map(run_condition, tasks, chunksize=1)
+            for r in pool.imap(run_condition, tasks, chunksize=1):
+                rows.append(r)
+                save()
     else:
-        rows = [run_condition(t) for t in tasks]
+        for t in tasks:
+            rows.append(run_condition(t))
+            save()
     print(cost(rows))
     if not a.table:
         print(gil_probe(seeds[0]))
         if a.baseline is not None:
             print(replay(seeds[0], a.baseline, a.replay))
     if a.table:
-        md = table(rows) + "\n\n" + anchors(rows)
+        md = "\n\n".join(x for x in (table(rows), goals(rows), calibrations(rows), per_jaw(rows), anchors(rows)) if x)
         print(md)
         if a.out is not None:
-            a.out.mkdir(parents=True, exist_ok=True)
-            (a.out / "rows.json").write_text(json.dumps(rows))
+            save()
             (a.out / "table.md").write_text(md + "\n\n" + cost(rows) + "\n")
     return 0
 

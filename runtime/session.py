@@ -305,7 +305,7 @@ class ScanSession:
                     joints = self._path_joints(history, int(stamp_ns) + int(d))
                 except StampError as exc:
                     joints = self._reading(history.latest()) if exc.reason == "future" else fallback
-                out[i] = self.T_world_base @ self.kinematics.fk(joints.q, "scanner")
+                out[i] = self.scanner_fk(joints.q)
             return out
         return path
 

@@ -5,6 +5,8 @@ act on the pose the runtime **integrates** the frame with, in this order:
 
     q_b     = q(t_capture + stamp_offset) + joint_bias          (joint history lookup)
     T_b     = T_world_base · FK_b(q_b)                           (FK_b: hand-eye error)
+                                        (calibrate-then-scan: T_world_base and FK_b's mount the
+                                         calibrated ones, :class:`RuntimeCalibration`)
     T_b     = [Exp(ω_d · τ) R_b | p_b + v_d · τ]                 (drift, τ = time since scan start)
     T_b     = T_b · [Exp(n_ω) | n_t],  n ~ N(0, σ²) per frame    (jitter, scanner frame)
 
@@ -52,7 +54,7 @@ from oralscan.runtime.registration import AnchorEstimate, PoseCorrector, Registr
 from oralscan.runtime.session import ScanSession, SessionConfig, StepRecord
 from oralscan.sim_twin.rollout import EpisodeResult, LockstepRollout
 
-__all__ = ["PoseErrorConfig", "PoseErrorRandomization", "sample_pose_errors", "push_rest_history", "PoseErrorModel",
+__all__ = ["PoseErrorConfig", "RuntimeCalibration", "PoseErrorRandomization", "sample_pose_errors", "push_rest_history", "PoseErrorModel",
            "PoseLog", "PROBE_POINTS", "SurfaceFit", "PerturbedScanSession", "PerturbedRollout", "PerturbedEpisode"]
 
 _V3 = tuple[float, float, float]
@@ -84,6 +86,17 @@ class PoseErrorConfig:
                 and self.stamp_offset == 0.0 and not any(self.drift_translation_rate)
                 and not any(self.drift_rotation_rate) and self.jitter_translation_sd == 0.0
                 and self.jitter_rotation_sd == 0.0)
+
+
+@dataclass(frozen=True, eq=False)
+class RuntimeCalibration:
+    """The calibration the runtime integrates with instead of the true model (calibrate-then-scan,
+    :mod:`oralscan.sim_twin.calibrated`): the hand-eye errors then act on top of this mount."""
+
+    T_flange_scanner: np.ndarray
+    """(4, 4) the calibrated mount (the solved X)."""
+    T_world_base: np.ndarray
+    """(4, 4) the calibrated robot base in world (from the solved phantom placement)."""
 
 
 @dataclass(frozen=True)
@@ -145,18 +158,24 @@ class PoseErrorModel:
         errors: the injected errors.
         T_world_base: (4, 4) robot base in world.
         seed: seed of the jitter draws.
+        calibration: the runtime's calibrated mount and base (None: the true ones).
     """
 
     def __init__(self, kinematics: Kinematics, errors: PoseErrorConfig, T_world_base: np.ndarray = np.eye(4),
-                 seed: int = 0) -> None:
+                 seed: int = 0, calibration: RuntimeCalibration | None = None) -> None:
         self.errors = errors
         self.T_world_base = np.asarray(T_world_base, dtype=np.float64)
+        self.T_world_base_believed = (self.T_world_base if calibration is None
+                                      else np.asarray(calibration.T_world_base, dtype=np.float64))
+        """(4, 4) the robot base in world the runtime places its frames with."""
         self._true = kinematics
         E = make_pose(so3_exp(np.asarray(errors.handeye_rotation)), np.asarray(errors.handeye_translation))
-        self.believed_kinematics = (kinematics if not (any(errors.handeye_translation) or any(errors.handeye_rotation))
-                                    else Kinematics(T_flange_scanner=kinematics.T_flange_scanner @ E,
+        mount = kinematics.T_flange_scanner if calibration is None else np.asarray(calibration.T_flange_scanner)
+        self.believed_kinematics = (kinematics if calibration is None and not (
+            any(errors.handeye_translation) or any(errors.handeye_rotation))
+                                    else Kinematics(T_flange_scanner=mount @ E,
                                                     T_scanner_tcp=kinematics.T_scanner_tcp))
-        """The runtime's robot model (its mount carries the hand-eye error)."""
+        """The runtime's robot model (its mount: the calibrated or true one, times the hand-eye error)."""
         self.joint_bias = np.asarray(errors.joint_bias, dtype=np.float64)
         """(7,) rad added to every joint reading."""
         self.offset_ns = int(round(errors.stamp_offset * 1e9))
@@ -181,7 +200,7 @@ class PoseErrorModel:
         """
         e = self.errors
         q = history.at(int(stamp_ns) + self.offset_ns).q + self.joint_bias
-        T = self.T_world_base @ self.believed_kinematics.fk(q, "scanner")
+        T = self.T_world_base_believed @ self.believed_kinematics.fk(q, "scanner")
         tau = (int(stamp_ns) - self._start_ns) * 1e-9
         if any(e.drift_rotation_rate):
             T[:3, :3] = so3_exp(np.asarray(e.drift_rotation_rate) * tau) @ T[:3, :3]
@@ -297,13 +316,15 @@ class PerturbedScanSession(ScanSession):
         errors: the injected errors (default none).
         corrector: the online correction, or None (integrate the believed pose).
         seed: jitter seed.
+        calibration: the runtime's calibrated mount and base (None: the true ones).
     """
 
     def __init__(self, policy: Policy, kinematics: Kinematics, cfg: SessionConfig = SessionConfig(),
                  T_world_base: np.ndarray = np.eye(4), errors: PoseErrorConfig = PoseErrorConfig(),
-                 corrector: PoseCorrector | None = None, seed: int = 0) -> None:
+                 corrector: PoseCorrector | None = None, seed: int = 0,
+                 calibration: RuntimeCalibration | None = None) -> None:
         super().__init__(policy, kinematics, cfg, T_world_base, corrector)
-        self.error_model = PoseErrorModel(kinematics, errors, self.T_world_base, seed)
+        self.error_model = PoseErrorModel(kinematics, errors, self.T_world_base, seed, calibration)
         self.log = PoseLog()
         self._resolver = _BelievedPoseResolver(self.error_model, kinematics)
 
@@ -324,8 +345,8 @@ class PerturbedScanSession(ScanSession):
         return JointSample(sample.stamp_ns, sample.q + self.error_model.joint_bias, sample.dq)
 
     def scanner_fk(self, q: np.ndarray) -> np.ndarray:
-        """(4, 4) T_world_scanner at joints ``q`` (7,) rad with the runtime's (believed) mount."""
-        return self.T_world_base @ self.error_model.believed_kinematics.fk(q, "scanner")
+        """(4, 4) T_world_scanner at joints ``q`` (7,) rad with the runtime's (believed) base and mount."""
+        return self.error_model.T_world_base_believed @ self.error_model.believed_kinematics.fk(q, "scanner")
 
     def step(self, frame: DepthFrame, history: JointStateHistory) -> StepRecord | None:
         """As :meth:`ScanSession.step`, with the perturbed capture pose; logs the poses of an
@@ -359,12 +380,14 @@ class PerturbedRollout(LockstepRollout):
 
     def run_perturbed(self, policy: Policy, errors: PoseErrorConfig = PoseErrorConfig(),
                       corrector: PoseCorrector | None = None, seed: int | None = None,
-                      policy_name: str | None = None) -> PerturbedEpisode:
-        """One episode; ``seed`` (default ``cfg.seed``) seeds the scanner noise and the jitter."""
+                      policy_name: str | None = None,
+                      calibration: RuntimeCalibration | None = None) -> PerturbedEpisode:
+        """One episode; ``seed`` (default ``cfg.seed``) seeds the scanner noise and the jitter;
+        ``calibration``: the runtime integrates with this mount and base (calibrate-then-scan)."""
         cfg = self.cfg
         seed = cfg.seed if seed is None else int(seed)
         session = PerturbedScanSession(policy, self.kinematics, cfg.session, self.T_world_base, errors, corrector,
-                                       seed)
+                                       seed, calibration)
         result, anchor = self.run_session(session, policy_name, seed=seed,
                                           prefill=lambda h, q, dq: push_rest_history(h, errors, cfg.tick, q, dq))
         return PerturbedEpisode(result, session.log, corrector, anchor)
