@@ -11,6 +11,20 @@ Usage::
         --conditions "joint bias,drift"                               # some rows (perfect always)
     .venv/bin/python benchmarks/bench_registration.py --table --jaws 10 --jaw-set train \
         --reg '{"min_update": 3e-05}'                                 # tuning jaws, another setting
+    nice -n 10 .venv/bin/python benchmarks/bench_registration.py --table --jaws 10 --jobs 1 \
+        --protocols calibrated --out /tmp/reg_cal                     # calibrate-then-scan only (issue 24)
+    .venv/bin/python benchmarks/bench_registration.py --from-rows /tmp/reg_cal/rows.json   # tables again
+
+Two protocols (``--protocols``). **calibrated** (calibrate-then-scan, the headline of issue 24,
+:mod:`oralscan.sim_twin.calibrated`): the twin first runs ``oralscan-calibrate``'s collect and
+solve (the bench phantom, the generator's jaw 0, at 0.5 m; the phantom's placement estimated) on
+joint readings that carry the error's joint bias and stamp offset, with the tool's prior mount
+off by its hand-eye error; the scan integrates with the solved mount and base
+(``T_world_base = T_world_phantom · T_base_phantom⁻¹``) and the error's joint bias, stamp offset,
+drift and jitter; one calibration per error, shared by all jaws. **scan** (the stress test):
+the error injected after calibration, against the true mount and base. The table says per row
+what acted in the calibration and what in the scan. Degradation is always against the
+perfect-pose scan (true mount and base); the jitter goal is on trueness, not CD.
 
 Every episode is a lockstep rollout (:class:`~oralscan.sim_twin.pose_errors.PerturbedRollout`)
 of the fixed scripted dense sweep on a held-out jaw (generator seeds 10000…; ``--jaw-set train``: the
