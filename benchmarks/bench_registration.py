@@ -348,6 +348,20 @@ def calibrations(rows: list[dict]) -> str:
     return "\n".join(out)
 
 
+def complete_jaws(rows: list[dict]) -> list[dict]:
+    """The rows of the jaws that ran every condition the first jaw ran (an interrupted run's
+    last jaw left out, so that every mean is over the same jaws)."""
+    def key(r: dict) -> tuple:
+        return r.get("protocol", "scan"), r["error"], r["corrected"]
+    if not rows:
+        return rows
+    want = {key(r) for r in rows if r["jaw"] == rows[0]["jaw"]}
+    have: dict[int, set] = {}
+    for r in rows:
+        have.setdefault(r["jaw"], set()).add(key(r))
+    return [r for r in rows if have[r["jaw"]] >= want]
+
+
 def anchors(rows: list[dict]) -> str:
     """Per corrected condition: which scan-end anchor model was applied on how many jaws, and
     the scan-end solve's wall time (median, max over the jaws)."""
@@ -471,13 +485,14 @@ def main(argv: list[str] | None = None) -> int:
                     help="with --table: comma-separated protocols: calibrated (calibrate-then-scan, the headline), "
                          "scan (errors injected after calibration, the stress test); the perfect-pose rows always run")
     ap.add_argument("--from-rows", type=Path, default=None,
-                    help="print the tables of a finished (or interrupted) run's rows.json instead of running")
+                    help="print the tables of a finished (or interrupted: its complete jaws) run's rows.json "
+                         "instead of running")
     ap.add_argument("--baseline", type=Path, default=None,
                     help="another registration.py to compare the cost with (replayed inputs, interleaved)")
     ap.add_argument("--replay", type=int, default=3, help="replays of the recorded inputs for --baseline")
     a = ap.parse_args(argv)
     if a.from_rows is not None:
-        rows = json.loads(a.from_rows.read_text())
+        rows = complete_jaws(json.loads(a.from_rows.read_text()))
         print("\n\n".join(x for x in (table(rows), goals(rows), calibrations(rows), per_jaw(rows), anchors(rows)) if x))
         return 0
     overrides = json.loads(a.reg)

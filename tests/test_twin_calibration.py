@@ -137,3 +137,33 @@ def test_calibrate_then_scan_protocol_on_one_jaw():
     assert "| calibrate-then-scan | joint bias ±1 mrad | joint bias / joint bias | kinematic (no correction) |" in md
     assert "| after calibration | joint bias ±1 mrad | — (true mount and base) / joint bias |" in md
     assert "joint bias ±1 mrad: world-CD degradation removed" in bench.goals(rows)
+
+
+def _row(jaw, protocol, error, corrected, cd, trueness):
+    return dict(jaw=jaw, protocol=protocol, error=error, corrected=corrected, cd=cd, cov=0.9, cd_aligned=cd,
+                cov_aligned=0.9, trueness=trueness, trueness_fitted=trueness, surface_error_median=0.0,
+                surface_error_p95=0.0, cd_joint1_turned={}, calibration=None, anchor=None)
+
+
+def test_bench_goals_use_the_perfect_scan_and_trueness_for_jitter():
+    """The bench's goal table (synthetic rows): world-CD degradation against the perfect-pose
+    scan, the jitter row on trueness, no degradation left → n/a; an interrupted run's last jaw
+    is left out of the means."""
+    bench = _bench()
+    je, jb, he = "jitter 0.1 mm, 1 mrad", "joint bias ±1 mrad", "hand-eye 0.71 mm, 0.54°"
+    rows = []
+    for jaw in (1, 2):
+        rows += [_row(jaw, "scan", "perfect", False, 1.000e-3, 5e-6), _row(jaw, "scan", "perfect", True, 1.010e-3, 10e-6),
+                 _row(jaw, "calibrated", jb, False, 1.100e-3, 100e-6), _row(jaw, "calibrated", jb, True, 1.015e-3, 50e-6),
+                 _row(jaw, "calibrated", je, False, 1.001e-3, 105e-6), _row(jaw, "calibrated", je, True, 1.004e-3, 45e-6),
+                 _row(jaw, "calibrated", he, False, 0.999e-3, 5e-6), _row(jaw, "calibrated", he, True, 1.002e-3, 9e-6)]
+    partial = rows + [_row(3, "scan", "perfect", False, 5e-3, 5e-6)]
+    assert bench.complete_jaws(partial) == rows
+    g = bench.goals(rows)
+    assert "| perfect poses + correction: CD change | +1.00 % | ≤ 2 % | yes |" in g
+    assert f"| {jb}: world-CD degradation removed | 85 % (degradation 0.1 mm) | ≥ 80 % | yes |" in g
+    assert f"| {je}: trueness error removed | 60 % (degradation 100 µm) | ≥ 40 % | yes |" in g
+    assert f"| {he}: world-CD degradation removed | n/a: no degradation left" in g
+    md = bench.table(rows)
+    assert f"| calibrate-then-scan | {jb} | joint bias / joint bias | corrected |" in md
+    assert "| 85 % / 85 % | 53 % |" in md                     # world / fitted CD; trueness (100−50)/(100−5)
