@@ -211,8 +211,9 @@ def _sites(name: str, protocol: str) -> str:
 
 
 def _removed(raw: float, cor: float, base: float) -> str:
+    """(raw − cor) / (raw − base) in %, or n/a when the uncorrected value is no worse than ``base``."""
     deg = raw - base
-    return f"{100 * (raw - cor) / deg:.0f} %" if abs(deg) > 1e-7 else "n/a (no degradation)"
+    return f"{100 * (raw - cor) / deg:.0f} %" if deg > 1e-7 else "n/a (no degradation)"
 
 
 def _group(rows: list[dict]) -> dict[tuple[str, str, bool], list[dict]]:
