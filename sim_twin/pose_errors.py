@@ -54,8 +54,8 @@ from oralscan.runtime.registration import AnchorEstimate, PoseCorrector, Registr
 from oralscan.runtime.session import ScanSession, SessionConfig, StepRecord
 from oralscan.sim_twin.rollout import EpisodeResult, LockstepRollout
 
-__all__ = ["PoseErrorConfig", "RuntimeCalibration", "PoseErrorRandomization", "sample_pose_errors", "push_rest_history", "PoseErrorModel",
-           "PoseLog", "PROBE_POINTS", "SurfaceFit", "PerturbedScanSession", "PerturbedRollout", "PerturbedEpisode"]
+__all__ = ["PoseErrorConfig", "RuntimeCalibration", "PoseErrorRandomization", "sample_pose_errors",
+           "push_rest_history", "PoseErrorModel", "PoseLog", "PROBE_POINTS", "SurfaceFit", "PerturbedScanSession", "PerturbedRollout", "PerturbedEpisode"]
 
 _V3 = tuple[float, float, float]
 
