@@ -49,7 +49,7 @@ import numpy as np
 from oralscan.calibration.collect import CollectConfig, CollectSequencer, Measurement
 from oralscan.calibration.config import SolveConfig, load_phantom
 from oralscan.calibration.offline import solve_views
-from oralscan.calibration.plan import PlanConfig, plan_poses
+from oralscan.calibration.plan import CalibrationPlan, PlanConfig, plan_poses
 from oralscan.calibration.recording import CollectRecording, load_views
 from oralscan.calibration.refine import RefineConfig
 from oralscan.drivers import protocol
@@ -60,7 +60,7 @@ from oralscan.drivers.transforms import invert_pose, make_pose, pose_error, so3_
 from oralscan.runtime.handeye_file import check_against_nominal
 from oralscan.runtime.kinematics import Kinematics
 from oralscan.runtime.observation import DEPTH_MAX, DEPTH_MIN
-from oralscan.runtime.runtime_config import load_runtime_config
+from oralscan.runtime.runtime_config import RuntimeConfig, load_runtime_config
 from oralscan.runtime.safety import WorkspaceFrame
 from oralscan.sim_twin.jaws import generate_jaw
 from oralscan.sim_twin.perturbed import write_phantom
@@ -213,8 +213,9 @@ def calibrate_twin(kinematics: Kinematics, errors: PoseErrorConfig = PoseErrorCo
                            pose_error(rep.X, kinematics.T_flange_scanner), pose_error(T_world_base, np.eye(4)))
 
 
-def _lockstep_collect(plan, prior: Kinematics, rt, ws: WorkspaceFrame, scanner: SimScanner, true_kin: Kinematics,
-                      errors: PoseErrorConfig, rec: CollectRecording, cfg: TwinCalibrationConfig) -> None:
+def _lockstep_collect(plan: CalibrationPlan, prior: Kinematics, rt: RuntimeConfig, ws: WorkspaceFrame,
+                      scanner: SimScanner, true_kin: Kinematics, errors: PoseErrorConfig, rec: CollectRecording,
+                      cfg: TwinCalibrationConfig) -> None:
     """The collect sequencer on an arm that takes every setpoint exactly, ticked at the control rate;
     the scanner renders from the true pose at 20 Hz; received messages of an open window recorded
     as the bus would (joint readings through :func:`reading_at`)."""
