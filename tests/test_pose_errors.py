@@ -71,9 +71,10 @@ def test_session_reads_biased_joints_and_fits_with_the_believed_mount(kin):
     expect = h.at(480_000_000).q + np.array(bias)                 # what the runtime reads
     np.testing.assert_allclose(captured.joints.q, expect)
     np.testing.assert_allclose(session._path_joints(h, 500_000_000).q, expect)
-    # the seed path past the newest joint state takes the newest reading, bias included
+    # the seed path past the newest joint state takes the newest reading, bias included, placed
+    # with the runtime's FK (the believed mount, as the capture pose)
     path = session._seed_path(h, 1_000_000_000, captured.joints)(np.array([0, 50_000_000]))
-    np.testing.assert_allclose(path[1], kin.fk(h.latest().q + np.array(bias), "scanner"), atol=1e-12)
+    np.testing.assert_allclose(path[1], kin.fk(h.latest().q + np.array(bias), "scanner") @ E, atol=1e-12)
     # the corrector's pairs get these joints; the joint-bias anchor fits with the runtime's FK
     np.testing.assert_allclose(session.scanner_fk(expect), captured.T_world_scanner, atol=1e-12)
     np.testing.assert_allclose(session.scanner_fk(expect), kin.fk(expect, "scanner") @ E, atol=1e-12)
