@@ -28,8 +28,9 @@ Collection fans out on Ray (:mod:`~.fanout`): each worker actor owns ``envs_per_
 the student's inference over every active slot, one Ray call per worker and decision.
 ``workers = 0`` runs the same workers in this process.
 
-On disk under ``OUT`` (resumable: a rerun loads every finished round and goes on; ``rounds``, ``epochs``
-and ``workers`` may change on a resume, the rest of the configuration may not):
+On disk under ``OUT`` (resumable: a rerun loads every finished round and goes on; the schedule ahead —
+``rounds``, ``epochs``, ``encoder_rounds``, ``head_epochs``, ``head_batch_size`` — and ``workers``,
+``threads`` may change on a resume, the rest of the configuration may not):
 ``data/round_XX.npz`` (states (N, 51, 55, 30) uint8 tri-state memory, proprio (N, 21) float32,
 labels (N, 6) float32, episode (N,) int32), ``rounds.jsonl`` (one line per finished round: dataset
 size, driver and validation coverage, losses), ``checkpoints/student.pt`` (export format, with the
@@ -441,7 +442,7 @@ def distill(cfg: DistillConfig, out: Path, progress: bool = True, address: str |
     cfg_dict = to_dict(cfg)
     cfg_file = out / "distill_config.json"
     if cfg_file.exists():     # a resume may change the schedule ahead; anything else makes another run
-        free = ("rounds", "epochs", "workers", "encoder_rounds", "head_epochs", "head_batch_size")
+        free = ("rounds", "epochs", "workers", "encoder_rounds", "head_epochs", "head_batch_size", "threads")
         same = {k: v for k, v in json.loads(cfg_file.read_text(encoding="utf-8")).items() if k not in free}
         if same != {k: v for k, v in json.loads(json.dumps(cfg_dict)).items() if k not in free}:
             raise ConfigError(f"{out} holds a run with another configuration ({cfg_file}); use a new --out "
@@ -578,6 +579,9 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--rounds", type=int, help="rounds in all (overrides the config)")
     p.add_argument("--episodes", type=int, help="episodes per round (overrides the config)")
     p.add_argument("--epochs", type=int, help="passes over the data after each round (overrides the config)")
+    p.add_argument("--encoder-rounds", type=int, help="rounds that fit the whole network (overrides the config)")
+    p.add_argument("--head-epochs", type=int, help="MLP-only passes after each round (overrides the config)")
+    p.add_argument("--threads", type=int, help="torch CPU threads of the learner (overrides the config)")
     p.add_argument("--workers", type=int, help="Ray worker actors, 0 = in-process (overrides the config)")
     p.add_argument("--address", help="join this Ray cluster instead of starting one ('auto', 'host:port')")
     p.add_argument("--no-export", action="store_true", help="do not export policy.onnx at the end")
@@ -590,7 +594,8 @@ def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     try:
         cfg = load_toml(DistillConfig, args.config) if args.config else DistillConfig()
-        over = {k: getattr(args, k) for k in ("rounds", "episodes", "epochs", "workers") if getattr(args, k) is not None}
+        over = {k: getattr(args, k) for k in ("rounds", "episodes", "epochs", "workers", "encoder_rounds", "head_epochs",
+                                                     "threads") if getattr(args, k) is not None}
         cfg = replace(cfg, **over)
         rec = distill(cfg, args.out, progress=not args.quiet, address=args.address, export=not args.no_export)
     except (ConfigError, ValueError, FileNotFoundError) as exc:
