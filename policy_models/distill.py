@@ -29,7 +29,7 @@ the student's inference over every active slot, one Ray call per worker and deci
 ``workers = 0`` runs the same workers in this process.
 
 On disk under ``OUT`` (resumable: a rerun loads every finished round and goes on; the schedule ahead —
-``rounds``, ``epochs``, ``encoder_rounds``, ``head_epochs``, ``head_batch_size`` — and ``workers``,
+``rounds``, ``epochs``, ``encoder_rounds``, ``head_epochs``, ``head_batch_size``, ``validation_episodes`` — and ``workers``,
 ``threads`` may change on a resume, the rest of the configuration may not):
 ``data/round_XX.npz`` (states (N, 51, 55, 30) uint8 tri-state memory, proprio (N, 21) float32,
 labels (N, 6) float32, episode (N,) int32), ``rounds.jsonl`` (one line per finished round: dataset
@@ -124,9 +124,9 @@ class DistillWorker:
 
     def __init__(self, env_cfg: EnvConfig, slots: int, seed: int, nice: int | None = None) -> None:
         torch.set_num_threads(1)
-        if nice is not None and os.getpriority(os.PRIO_PROCESS, 0) != nice:
-            with contextlib.suppress(PermissionError):     # Ray starts its workers at nice 15
-                os.setpriority(os.PRIO_PROCESS, 0, nice)
+        if nice is not None:
+            from oralscan.policy_models.fanout import adopt_priority
+            adopt_priority(nice)
         self.env_cfg = env_cfg
         self.seed = seed
         self._envs: dict[tuple[int, str], ScanEnv] = {}
@@ -300,10 +300,11 @@ def run_episodes(pool: WorkerPool, actor: torch.nn.Module | None, tasks: list[di
 
 def round_tasks(cfg: DistillConfig, r: int, validation: bool = False) -> list[dict]:
     """The episodes of round ``r`` (deterministic from the seed): arches alternate, jaws cycle
-    through the training (or validation) seeds in a seeded order."""
+    through the training seeds in a seeded order. ``validation``: the same validation episodes
+    every round (so the rounds' validation numbers compare)."""
     seeds = cfg.validation_seeds if validation else cfg.train_seeds
     n = cfg.validation_episodes if validation else cfg.episodes
-    rng = np.random.default_rng([cfg.seed, r, int(validation)])
+    rng = np.random.default_rng([cfg.seed, 0 if validation else r, int(validation)])
     order = rng.permutation(len(seeds)) if seeds else np.zeros(0, dtype=int)
     beta = 0.0 if validation else (1.0 if r == 0 else cfg.beta_decay ** r)
     tasks = []
@@ -442,7 +443,8 @@ def distill(cfg: DistillConfig, out: Path, progress: bool = True, address: str |
     cfg_dict = to_dict(cfg)
     cfg_file = out / "distill_config.json"
     if cfg_file.exists():     # a resume may change the schedule ahead; anything else makes another run
-        free = ("rounds", "epochs", "workers", "encoder_rounds", "head_epochs", "head_batch_size", "threads")
+        free = ("rounds", "epochs", "workers", "encoder_rounds", "head_epochs", "head_batch_size", "threads",
+                "validation_episodes")
         same = {k: v for k, v in json.loads(cfg_file.read_text(encoding="utf-8")).items() if k not in free}
         if same != {k: v for k, v in json.loads(json.dumps(cfg_dict)).items() if k not in free}:
             raise ConfigError(f"{out} holds a run with another configuration ({cfg_file}); use a new --out "
@@ -582,6 +584,7 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--encoder-rounds", type=int, help="rounds that fit the whole network (overrides the config)")
     p.add_argument("--head-epochs", type=int, help="MLP-only passes after each round (overrides the config)")
     p.add_argument("--threads", type=int, help="torch CPU threads of the learner (overrides the config)")
+    p.add_argument("--validation-episodes", type=int, help="student-only validation episodes per round (overrides the config)")
     p.add_argument("--workers", type=int, help="Ray worker actors, 0 = in-process (overrides the config)")
     p.add_argument("--address", help="join this Ray cluster instead of starting one ('auto', 'host:port')")
     p.add_argument("--no-export", action="store_true", help="do not export policy.onnx at the end")
@@ -595,7 +598,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         cfg = load_toml(DistillConfig, args.config) if args.config else DistillConfig()
         over = {k: getattr(args, k) for k in ("rounds", "episodes", "epochs", "workers", "encoder_rounds", "head_epochs",
-                                                     "threads") if getattr(args, k) is not None}
+                                                     "threads", "validation_episodes") if getattr(args, k) is not None}
         cfg = replace(cfg, **over)
         rec = distill(cfg, args.out, progress=not args.quiet, address=args.address, export=not args.no_export)
     except (ConfigError, ValueError, FileNotFoundError) as exc:

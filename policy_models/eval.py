@@ -329,8 +329,10 @@ class _EpisodeWorker:
     step's report to the inbox actor and waiting for it to arrive, so a step is in the inbox
     before its episode's row is returned."""
 
-    def __init__(self, inbox: Any) -> None:
+    def __init__(self, inbox: Any, nice: int) -> None:
+        from oralscan.policy_models.fanout import adopt_priority
         _normal_scheduling()
+        adopt_priority(nice)
         self.inbox = inbox
 
     def _report(self, report: tuple) -> None:
@@ -388,7 +390,7 @@ def _run_on_ray(tasks: list[dict[str, Any]], jobs: int, address: str | None, ste
             raise ValueError(f"--jobs {jobs}: {where} has only {slots:g} CPU slots")
         inbox = ray.remote(num_cpus=0)(_Inbox).remote()
         worker_cls = ray.remote(num_cpus=1)(_EpisodeWorker)
-        workers = [worker_cls.remote(inbox) for _ in range(min(jobs, len(tasks)))]
+        workers = [worker_cls.remote(inbox, os.getpriority(os.PRIO_PROCESS, 0)) for _ in range(min(jobs, len(tasks)))]
         todo = list(reversed(tasks))
         running: dict[Any, tuple[Any, dict[str, Any]]] = {}     # object ref → (worker, task)
 

@@ -13,7 +13,16 @@ import contextlib
 import os
 from collections.abc import Iterator
 
-__all__ = ["ray_cluster", "default_workers"]
+__all__ = ["ray_cluster", "default_workers", "adopt_priority"]
+
+
+def adopt_priority(nice: int) -> None:
+    """Run this (worker) process at the driver's ``nice`` value: Ray starts its workers at nice 15,
+    so on a busy host any other job would starve the fan-out it was asked to speed up. Raising
+    the priority needs privilege; without it the worker keeps Ray's."""
+    if os.getpriority(os.PRIO_PROCESS, 0) != nice:
+        with contextlib.suppress(PermissionError):
+            os.setpriority(os.PRIO_PROCESS, 0, nice)
 
 
 def default_workers() -> int:

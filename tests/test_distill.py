@@ -40,6 +40,7 @@ def test_schedule_keeps_validation_and_held_out_jaws_apart():
     assert betas == [1.0, cfg.beta_decay, cfg.beta_decay ** 2]
     assert all(t["beta"] == 0.0 for t in round_tasks(cfg, 2, validation=True))
     assert round_tasks(cfg, 1) == round_tasks(cfg, 1)          # deterministic from the seed
+    assert round_tasks(cfg, 1, validation=True) == round_tasks(cfg, 4, validation=True)   # one validation set
 
 
 def test_config_refuses_no_training_jaw():
