@@ -10,7 +10,8 @@ Policies: ``onnx:FILE`` (an exported policy, run by :class:`~oralscan.runtime.po
 ``dense-sweep``, ``nbv-volumetric``, ``nbv-frontier`` (:mod:`oralscan.policy_models.baselines`),
 ``hold`` (never moves), ``planned-teacher`` (privileged: it reads the twin's true coverage state)
 and ``view-cover`` (privileged: IK-checked greedy set-cover views run with the action clip, the
-gate's wait and the IK iterations lifted — the ceiling row every policy is compared to); rows of
+gate's wait, the IK iterations and the clearance shield lifted — the ceiling row every policy is
+compared to; it alone runs unlimited); rows of
 privileged policies are marked "(privileged)". Jaws: ``held-out`` | ``train`` (generator seeds) or a folder of
 Teeth3DS files; episode i scans jaw i mod (number of jaws) with scanner-noise seed ``seed + i``.
 
@@ -115,13 +116,20 @@ class EvalSettings:
     reference_spacing: float
     shield: bool = True
 
-    def rollout_config(self, episode: int) -> RolloutConfig:
-        """The rollout settings of episode ``episode``."""
-        return RolloutConfig(session=SessionConfig(horizon=self.horizon),
-                             coverage=CoverageConfig(tau_cov=self.tau_cov, gate="none"),
-                             mujoco=self.mujoco, seed=self.seed + episode,
-                             reference_spacing=self.reference_spacing,
-                             shield=ClearanceConfig(enabled=self.shield))
+    def rollout_config(self, episode: int, kind: str | None = None) -> RolloutConfig:
+        """The rollout settings of episode ``episode`` for a policy of ``kind`` (see
+        :func:`parse_policy`): the ceiling (``view-cover``) runs with every motion limit lifted
+        (:func:`~oralscan.policy_models.baselines.unlimited_rollout_config`), every other
+        policy, the planned teacher included, under the plain settings."""
+        cfg = RolloutConfig(session=SessionConfig(horizon=self.horizon),
+                            coverage=CoverageConfig(tau_cov=self.tau_cov, gate="none"),
+                            mujoco=self.mujoco, seed=self.seed + episode,
+                            reference_spacing=self.reference_spacing,
+                            shield=ClearanceConfig(enabled=self.shield))
+        if kind == "view-cover":
+            from oralscan.policy_models.baselines import unlimited_rollout_config
+            cfg = unlimited_rollout_config(cfg)
+        return cfg
 
 
 def parse_policy(text: str) -> tuple[str, str | None]:
@@ -281,10 +289,7 @@ def run_episode(task: dict[str, Any], report: Callable[[tuple], None] | None = N
     queue of :func:`_init_worker`).
     """
     settings: EvalSettings = task["settings"]
-    cfg = settings.rollout_config(task["episode"])
-    if task["kind"] in PRIVILEGED:
-        from oralscan.policy_models.baselines import unlimited_rollout_config
-        cfg = unlimited_rollout_config(cfg)
+    cfg = settings.rollout_config(task["episode"], task["kind"])
     rollout = _rollout(task["jaw"], cfg)
     policy = make_policy(task["label"], task["kind"], task["arg"], rollout)
     out = Path(task["out"])

@@ -6,9 +6,10 @@ in world, the arm's start configuration):
 
 1. **views**: the reachability check's views of every tooth region
    (:func:`oralscan.runtime.reach.sample_views` on the reference's tooth samples, the jaw mesh
-   occluding, the wand capsule clear) that DLS IK reaches from the start configuration inside the
-   joint margins (:func:`oralscan.runtime.reach.reachable`) and whose TCP the session's workspace
-   clamp leaves where it is;
+   occluding, the wand capsule at least the clearance shield's ``clearance`` from the jaw mesh,
+   so each view is a pose a shielded arm may hold) that DLS IK reaches from the start
+   configuration inside the joint margins (:func:`oralscan.runtime.reach.reachable`) and whose
+   TCP the session's workspace clamp leaves where it is;
 2. **what each view sees**: the reference samples (teeth and tooth-adjacent gum) inside the
    scanner's frustum and depth range, within ``max_incidence_deg`` of the optical axis, with a
    free line of sight through the jaw mesh;
@@ -17,10 +18,15 @@ in world, the arm's start configuration):
    nearest-neighbour order of their IK solutions from the start joints, each checked with the
    rollout arm's own IK from the previous view's joints (a view it misses is dropped).
 
-Each :meth:`ViewCoverPolicy.act` returns the unclipped action to the next view (the rollout it
-runs in lifts the motion limits: :func:`unlimited_rollout_config`), then holds still once every
-view was visited. The action is exactly the session's inverse, so with the clip lifted the
-target *is* the view; a view the arm does not reach in the gate's wait is left as it got.
+Each :meth:`ViewCoverPolicy.act` returns the unclipped action to the next view, then holds still
+once every view was visited. The rollout it runs in lifts every motion limit
+(:func:`unlimited_rollout_config`): the action clip, the gate's wait, the IK iterations and the
+clearance shield. The action is exactly the session's inverse, so with the clip lifted the
+target *is* the view. A jump is not a path: the arm's straight joint-space line from one view to
+the next often passes through or beside the jaw, and the shield (which checks that line) would
+hold it and leave the wand stuck next to the surface for the rest of the tour — only the views
+are checked for clearance, not the way between them. A view the arm does not reach in the gate's
+wait is left as it got.
 """
 
 from __future__ import annotations
@@ -50,7 +56,8 @@ class ViewCoverConfig:
     """View-cover planning settings."""
 
     views: ReachConfig = param(default_factory=lambda: ReachConfig(targets_per_region=3, directions_per_ring=6),
-                               doc="candidate views: the reachability check's sampling, denser")
+                               doc="candidate views: the reachability check's sampling, denser (its wand_clearance "
+                                   "is raised to the rollout's shield clearance where smaller)")
     max_incidence_deg: float = param(65.0, lo=0.0, hi=90.0, unit="deg",
                                      doc="a sample counts as seen within this angle of the optical axis (dropout start)")
     min_gain: int = param(20, lo=1, hi=100_000, doc="stop choosing views adding fewer new samples than this")
@@ -59,9 +66,13 @@ class ViewCoverConfig:
 
 def unlimited_rollout_config(cfg):
     """The lockstep settings of the ceiling: ``cfg`` (a RolloutConfig) with the action clip,
-    the gate's wait and the IK iterations lifted (a view is one decision away)."""
+    the gate's wait and the IK iterations lifted (a view is one decision away) and the clearance
+    shield off (a jump is not a path the shield could check; module docstring). Only the ceiling
+    runs under them (``oralscan-eval`` gives every other policy, the planned teacher included,
+    the plain settings)."""
     return replace(cfg, session=replace(cfg.session, action_clip=100.0),     # 1 m, 4 rad: any view
-                   gate=replace(cfg.gate, max_wait=10.0), arm=replace(cfg.arm, ik_max_iters=1000))
+                   gate=replace(cfg.gate, max_wait=10.0), arm=replace(cfg.arm, ik_max_iters=1000),
+                   shield=replace(cfg.shield, enabled=False))
 
 
 def _seen(T_world_scanner: np.ndarray, pts: np.ndarray, nrm: np.ndarray, K: np.ndarray, size: tuple[int, int],
@@ -111,8 +122,9 @@ class ViewCoverPolicy(Policy):
         surface = ReachSurface(jaw.id, ref.points[teeth], ref.normals[teeth], ref.tooth[teeth], region5,
                                verts, jaw.faces)
         T_start = rollout.T_world_base @ kin.fk(rollout.q_start, "scanner")
-        views = sample_views(surface, kin, rollout.T_world_base, cfg.views, T_start)
-        res = reachable(views, kin, rollout.q_start, cfg.views)
+        vcfg = replace(cfg.views, wand_clearance=max(cfg.views.wand_clearance, rollout.cfg.shield.clearance))
+        views = sample_views(surface, kin, rollout.T_world_base, vcfg, T_start)
+        res = reachable(views, kin, rollout.q_start, vcfg)
         T_sc_tcp = kin.T_scanner_tcp
         keep = [i for i in np.flatnonzero(res.reachable)
                 if not any(clamp_to_workspace((res.T_world_scanner[i] @ T_sc_tcp)[:3, 3], ws)[1:])]
