@@ -143,6 +143,7 @@ def test_the_ceiling_row_is_marked_privileged_and_runs_unlimited():
     cfg = unlimited_rollout_config(base)
     assert cfg.session.action_clip * 0.01 >= 0.5 and cfg.gate.max_wait > base.gate.max_wait
     assert cfg.arm.ik_max_iters > base.arm.ik_max_iters and cfg.workspace == base.workspace
+    assert base.shield.enabled and not cfg.shield.enabled       # a jump is not a path the shield checks
 
 
 @pytest.mark.slow
@@ -153,5 +154,5 @@ def test_view_cover_reaches_its_planned_views(tmp_path):
             "--out", str(tmp_path)]
     assert ev.main(argv) == 0
     (row,) = json.loads((tmp_path / "report.json").read_text())["episodes"]
-    assert row["invalid_actions"] == 0 and row["clamped_steps"] == 0
+    assert row["invalid_actions"] == 0 and row["clamped_steps"] == 0 and row["shield_events"] == 0
     assert row["avg_cov"] > 0.3
