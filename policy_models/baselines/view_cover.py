@@ -25,8 +25,9 @@ clearance shield. The action is exactly the session's inverse, so with the clip 
 target *is* the view. A jump is not a path: the arm's straight joint-space line from one view to
 the next often passes through or beside the jaw, and the shield (which checks that line) would
 hold it and leave the wand stuck next to the surface for the rest of the tour — only the views
-are checked for clearance, not the way between them. A view the arm does not reach in the gate's
-wait is left as it got.
+are checked for clearance, not the way between them (with ``--mujoco`` a jump may therefore hit
+the jaw and count contacts: the ceiling is the kinematic arm's). A view the arm does not reach in
+the gate's wait is left as it got.
 """
 
 from __future__ import annotations
