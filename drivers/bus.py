@@ -24,7 +24,7 @@ import json
 import re
 import threading
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any, Callable, Generic, Iterable, Mapping, Protocol, TypeVar
 
 import zenoh
@@ -248,9 +248,12 @@ class Received:
         payload: the CDR bytes exactly as received.
         schema: the schema the sender declared (parsed from the encoding, or the raw encoding
             text when it is not ``application/cdr;<type>``, so :meth:`decode` refuses it).
-        recv_ns: ``time.time_ns()`` when the callback ran.
+        recv_ns: ``time.time_ns()`` when the callback ran (host wall clock: compared with the
+            sender's header stamp, and the recording's log time).
         source: the publishing entity (``"<zid>/<eid>"``, :func:`source_text`) when the sender
             attached Zenoh source info (every :class:`Publisher` does), else None.
+        recv_mono_ns: ``time.monotonic_ns()`` when the callback ran: the clock for every age,
+            timeout and staleness rule (a wall-clock step, NTP or by hand, does not move it).
     """
 
     key: str
@@ -259,6 +262,7 @@ class Received:
     schema: str
     recv_ns: int
     source: str | None = None
+    recv_mono_ns: int = field(kw_only=True)
 
     def decode(self) -> Any:
         """The validated message; raises ProtocolError if the payload is malformed."""
@@ -292,7 +296,8 @@ def subscribe(session: zenoh.Session, key: str, typename: str,
         info = sample.source_info
         sink(Received(str(sample.key_expr), typename, sample.payload.to_bytes(),
                       _schema_text(sample.encoding), time.time_ns(),
-                      source_text(info.source_id) if info is not None and info.source_id is not None else None))
+                      source_text(info.source_id) if info is not None and info.source_id is not None else None,
+                      recv_mono_ns=time.monotonic_ns()))
 
     return session.declare_subscriber(key, on_sample)
 
@@ -310,7 +315,7 @@ def subscribe_latched(session: zenoh.Session, key: str, typename: str, sink: Cal
         if sample.kind != zenoh.SampleKind.PUT:
             return
         sink(Received(str(sample.key_expr), typename, sample.payload.to_bytes(), _schema_text(sample.encoding),
-                      time.time_ns()))
+                      time.time_ns(), recv_mono_ns=time.monotonic_ns()))
 
     return zenoh.ext.declare_advanced_subscriber(
         session, key, on_sample, history=zenoh.ext.HistoryConfig(detect_late_publishers=True))
@@ -327,7 +332,7 @@ def fetch_latched(session: zenoh.Session, key: str, typename: str, sink: Callabl
             continue
         sample = rep.ok
         sink(Received(str(sample.key_expr), typename, sample.payload.to_bytes(), _schema_text(sample.encoding),
-                      time.time_ns()))
+                      time.time_ns(), recv_mono_ns=time.monotonic_ns()))
         n += 1
     return n
 

@@ -8,7 +8,9 @@
 The runtime records, at each scan start, what a rerun needs (topic ``<ns>/runtime/scan/start``,
 ``std_msgs/String`` JSON: the effective runtime configuration, the policy file, the hand-eye and
 TCP transforms in use). The replay reads the file once, in log-time order, and drives the same
-objects the live perception worker drives:
+objects the live perception worker drives, built by the same function
+(:func:`~oralscan.runtime.runtime_config.build_scan_session`: the pose corrector of a scan
+recorded with ``[registration] enabled``, and the clearance shield, are rebuilt too):
 
 * every recorded ``joint_states`` message is pushed into a :class:`JointStateHistory` when its
   log (receive) time comes, so at a decision the history holds exactly what the live worker held
@@ -17,7 +19,11 @@ objects the live perception worker drives:
 * at each recorded ``policy_step`` — logged at its decision time — the :class:`DecisionGate` is
   asked with that time, then :meth:`ScanSession.step` runs on the recorded depth frame the step
   names (its header stamp) with the newest camera info received by then;
-* the supervisor's action and target checks are repeated to recompute ``action_rejected``.
+* the supervisor's action and target checks are repeated to recompute ``action_rejected``;
+* at each recorded ``memory_voxels`` message (the memory's occupied and frontier voxels, published
+  right after the step it names) the replayed memory's voxels after that step are compared with
+  it: the grid and both voxel sets must be equal (so the memory — registration's corrected
+  poses included — is reproduced, not only the decisions).
 
 Each replayed decision is compared with the recorded one: step index, raw and scaled action,
 target pose, termination, rejection; values agree within ``atol`` + ``rtol`` · |recorded|
@@ -48,10 +54,11 @@ from oralscan.runtime.observation import DepthError, DepthFrame
 from oralscan.runtime.policy import OnnxPolicy, PolicyError
 from oralscan.runtime.pose_history import JointStateHistory, StampError
 from oralscan.runtime.recorder import RecordingError, read_messages
-from oralscan.runtime.runtime_config import RuntimeConfig, pose_matrix_from_config
+from oralscan.runtime.runtime_config import RuntimeConfig, build_scan_session, pose_matrix_from_config
 from oralscan.runtime.safety import Supervisor, WorkspaceFrame, stamp_violation
 from oralscan.runtime.service import JOINT_RING_CAPACITY
-from oralscan.runtime.session import DecisionGate, ScanSession
+from oralscan.runtime.view_scene import memory_voxel_indices
+from oralscan.runtime.session import DecisionGate
 from oralscan.drivers.cli_common import finish_parser
 
 __all__ = ["Difference", "ReplayReport", "ReplayError", "replay", "main"]
@@ -84,6 +91,7 @@ class ReplayReport:
     scans: int = 0
     steps_recorded: int = 0
     steps_replayed: int = 0
+    memory_checked: int = 0        # recorded memory_voxels messages compared with the replayed memory
     max_abs_error: float = 0.0
     differences: list[Difference] = field(default_factory=list)
 
@@ -93,7 +101,8 @@ class ReplayReport:
 
     def as_dict(self) -> dict[str, Any]:
         return {"path": self.path, "scans": self.scans, "steps_recorded": self.steps_recorded,
-                "steps_replayed": self.steps_replayed, "max_abs_error": self.max_abs_error,
+                "steps_replayed": self.steps_replayed, "memory_checked": self.memory_checked,
+                "max_abs_error": self.max_abs_error,
                 "differences": [dict(step=d.step, field=d.field, recorded=_jsonable(d.recorded),
                                      replayed=_jsonable(d.replayed)) for d in self.differences]}
 
@@ -126,7 +135,8 @@ class _Scan:
         self.T_world_base = pose_matrix_from_config(cfg.robot.base_position, cfg.robot.base_quaternion)
         T_base_world = np.linalg.inv(self.T_world_base)
         self.T_base_world = T_base_world
-        self.session = ScanSession(self.policy, kin, cfg.session, self.T_world_base)
+        # built as the service builds it (pose corrector and clearance shield as configured)
+        self.session = build_scan_session(cfg, self.policy, kin)
         self.session.reset(cfg.workspace)
         self.gate = DecisionGate(cfg.gate)
         # the live history is one for the whole run: keep the previous scan's
@@ -134,6 +144,7 @@ class _Scan:
         self.supervisor = Supervisor(cfg.safety, 1.0 / cfg.control.rate_hz)
         self.workspace = WorkspaceFrame((T_base_world @ np.r_[cfg.workspace.centre_array, 1.0])[:3],
                                         T_base_world[:3, :3])
+        self.last_step: int | None = None   # index of the last decision replayed
 
 
 class _Comparer:
@@ -194,7 +205,8 @@ def replay(path: str | Path, policy: str | Path | None = None, atol: float = 1e-
     info: Any = None
     early: deque[Any] = deque(maxlen=JOINT_RING_CAPACITY)
     suffixes = {"start": "/runtime/scan/start", "joint": "/arm/joint_states", "depth": "/scanner/depth",
-                "info": "/scanner/camera_info", "step": "/runtime/policy_step"}
+                "info": "/scanner/camera_info", "step": "/runtime/policy_step",
+                "voxels": "/runtime/memory_voxels"}
     prefix = None if namespace is None else Keys.topic(Keys(namespace).namespace)
 
     def kind_of(topic: str) -> str | None:
@@ -230,6 +242,8 @@ def replay(path: str | Path, policy: str | Path | None = None, atol: float = 1e-
         elif kind == "step":
             report.steps_recorded += 1
             _replay_step(scan, m, frames, info, cmp, report)
+        elif kind == "voxels" and scan is not None:
+            _compare_memory(scan, m.msg, cmp, report)
     if report.scans == 0:
         raise ReplayError(f"{path}: no scan-start record ({suffixes['start']}); was it recorded by "
                           "oralscan-runtime?")
@@ -283,6 +297,7 @@ def _replay_step(scan: _Scan | None, m: Any, frames: dict, info: Any, cmp: _Comp
                                              f"frame dropped ({session.drops.as_dict()})"))
         return
     scan.gate.mark(now)
+    scan.last_step = record.step
     report.steps_replayed += 1
     raw = np.full(6, np.nan, np.float32)
     a = np.asarray(record.action_raw, dtype=np.float64).reshape(-1)
@@ -298,6 +313,29 @@ def _replay_step(scan: _Scan | None, m: Any, frames: dict, info: Any, cmp: _Comp
                     and scan.supervisor.check_target(T_base_target, scan.workspace, now).ok
                     and record.action_valid)
     cmp.equal(index, "action_rejected", bool(msg.action_rejected), rejected)
+
+
+def _compare_memory(scan: _Scan, msg: Any, cmp: _Comparer, report: ReplayReport) -> None:
+    """Compare a recorded ``memory_voxels`` message with the replayed memory after the step it
+    names (skipped when that step was not the last one replayed: its difference is listed)."""
+    try:
+        mv = protocol.memory_voxels_arrays(msg)
+    except ProtocolError:
+        return  # the recorder kept only what decodes; nothing to compare
+    memory = scan.session.memory
+    if memory is None or scan.last_step != mv.step_index:
+        return
+    report.memory_checked += 1
+    ws = memory.workspace
+    occupied, frontier = memory_voxel_indices(memory.states())
+    cmp.equal(mv.step_index, "memory grid", (mv.shape, tuple(np.round(mv.origin, 9)), round(mv.voxel_size, 12)),
+              (tuple(memory.shape), tuple(np.round(ws.grid_origin, 9)), round(float(ws.voxel_size), 12)))
+    for name, recorded, replayed in (("memory occupied voxels", mv.occupied, occupied),
+                                     ("memory frontier voxels", mv.frontier, frontier)):
+        if not np.array_equal(np.asarray(recorded, np.int64), np.asarray(replayed, np.int64)):
+            n_diff = int(np.setxor1d(recorded, replayed).size)
+            cmp.equal(mv.step_index, name, f"{len(recorded)} voxels",
+                      f"{len(replayed)} voxels ({n_diff} differ)")
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -321,7 +359,8 @@ def main(argv: list[str] | None = None) -> int:
         print(json.dumps(report.as_dict(), indent=2))
     else:
         print(f"{report.path}: {report.scans} scan(s), {report.steps_recorded} recorded decisions, "
-              f"{report.steps_replayed} replayed, max deviation {report.max_abs_error:.3g}")
+              f"{report.steps_replayed} replayed, {report.memory_checked} memory snapshots compared, "
+              f"max deviation {report.max_abs_error:.3g}")
         for d in report.differences[:50]:
             print(f"  DIFFERENCE {d}")
         if len(report.differences) > 50:

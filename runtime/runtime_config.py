@@ -27,20 +27,23 @@ import numpy as np
 
 from oralscan.drivers.config import ConfigError, from_dict, merge_tables, param, read_toml
 from oralscan.drivers.security import NodeSecurity, resolve_security_paths
+from oralscan.runtime.clearance import ClearanceShield
+from oralscan.runtime.kinematics import Kinematics
+from oralscan.runtime.policy import Policy
 from oralscan.runtime.pose_history import JointHistoryConfig
 from oralscan.runtime.policy import OnnxPolicyConfig
 from oralscan.runtime.reach import ReachCheckConfig
 from oralscan.runtime.recorder import RecorderConfig
-from oralscan.runtime.registration import RegistrationConfig
+from oralscan.runtime.registration import PoseCorrector, RegistrationConfig
 from oralscan.runtime.safety import DEFAULT_CONFIG_PATH as SAFETY_BASE_PATH
 from oralscan.runtime.safety import SafetyConfig, check_consistency
-from oralscan.runtime.session import GateConfig, SessionConfig
+from oralscan.runtime.session import GateConfig, ScanSession, SessionConfig
 from oralscan.runtime.trajectory import TrajectoryConfig
 from oralscan.runtime.workspace import WorkspaceConfig
 
 __all__ = ["BusConfig", "ControlConfig", "PerceptionConfig", "PolicyConfig", "RecordingConfig",
            "RobotConfig", "RuntimeConfig", "CONFIG_DIR", "load_runtime_config", "default_policy_path",
-           "pose_matrix_from_config"]
+           "pose_matrix_from_config", "build_scan_session"]
 
 CONFIG_DIR = Path(__file__).with_name("configs")
 """Folder of the shipped configuration files."""
@@ -193,6 +196,27 @@ def pose_matrix_from_config(position, quaternion_wxyz) -> np.ndarray:
                  [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]]
     T[:3, 3] = position
     return T
+
+
+def build_scan_session(cfg: RuntimeConfig, policy: Policy, kinematics: Kinematics) -> ScanSession:
+    """The scan session a runtime configuration describes — the one construction the service
+    and ``oralscan-replay`` share, so a replay reruns exactly what the live worker ran.
+
+    ``cfg.session`` shapes the session; the base placement (``cfg.robot``) gives ``T_world_base``;
+    ``[registration] enabled`` adds the pose corrector (:class:`PoseCorrector`) and
+    ``[safety.clearance] enabled`` the clearance shield (:class:`ClearanceShield`, its field fed
+    from the memory; the service hands it to the supervisor as :attr:`ScanSession.shield`).
+    The session still needs :meth:`ScanSession.reset` with the scan's workspace.
+
+    Args:
+        cfg: the runtime configuration (for a replay: the recorded one).
+        policy: the policy the session runs.
+        kinematics: FK with the hand-eye and TCP transforms in use.
+    """
+    shield = ClearanceShield(cfg.workspace, cfg.safety.clearance) if cfg.safety.clearance.enabled else None
+    corrector = PoseCorrector(cfg.registration) if cfg.registration.enabled else None
+    T_world_base = pose_matrix_from_config(cfg.robot.base_position, cfg.robot.base_quaternion)
+    return ScanSession(policy, kinematics, cfg.session, T_world_base, corrector, shield)
 
 
 def load_runtime_config(path: str | Path | None = None) -> RuntimeConfig:

@@ -1,6 +1,10 @@
 """The safety supervisor: every rule between the policy and the arm, as pure synchronous code.
 
-Nothing here does I/O or reads a clock; the caller passes stamps (int ns, one monotonic clock).
+Nothing here does I/O or reads a clock; the caller passes stamps (int ns, one monotonic clock:
+``now_ns`` and the receive times of the inputs it judges, never bus header stamps — the service
+uses ``time.monotonic_ns()`` and ``Received.recv_mono_ns``, so a wall-clock step cannot make a
+stale input look fresh). Only :func:`stamp_violation` compares header stamps, with the wall-clock
+receipt time.
 Three entry points:
 
 * :meth:`Supervisor.check_action` — the policy's raw action (6,) must be finite and within
@@ -246,7 +250,8 @@ def stamp_violation(stamp_ns: int, recv_ns: int, cfg: StalenessConfig) -> str | 
 
     Args:
         stamp_ns: the sample's header stamp (int ns, host clock).
-        recv_ns: when it was received (int ns, ``time.time_ns()``).
+        recv_ns: when it was received (int ns, ``time.time_ns()``, the wall clock the sender
+            stamps in; ``Received.recv_ns``).
         cfg: ``stamp_future_s`` / ``stamp_past_s`` bound ``stamp_ns - recv_ns``.
     """
     lead_s = (int(stamp_ns) - int(recv_ns)) * 1e-9
@@ -419,7 +424,8 @@ class ProposedCommand:
 
 @dataclass(frozen=True, eq=False)
 class TickInputs:
-    """Everything one control tick knows (stamps are receive times on the caller's clock, ns).
+    """Everything one control tick knows (stamps are receive times on the caller's monotonic
+    clock, ns; ages are ``now_ns`` minus them).
 
     now_ns: this tick's time. joint_state_stamp_ns / depth_stamp_ns: when the latest joint
     state / depth frame arrived, None if never. q_meas, dq_meas: (7,) latest measured state.

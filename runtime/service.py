@@ -21,12 +21,25 @@ Threads and who owns what:
   on the disk.
 * **Zenoh callbacks** — only hand raw samples to latest-value slots and rings.
 
-Clock: every stamp on the bus and in the recording is ``time.time_ns()`` (one host clock; the
-drivers stamp in it too). Ticks are scheduled on the monotonic clock. A joint state or depth
-frame stamped more than ``safety.staleness.stamp_future_s`` after its receipt (or
-``stamp_past_s`` before it) is malformed input: rejected, counted (``messages_rejected``,
-``stamps_rejected_*`` in the summary's counters), never used, so one sample stamped ahead cannot outrank
-every truthful one after it.
+Clocks — two, each for one job:
+
+* **Monotonic** (``time.monotonic_ns()``): every age, timeout and staleness rule. The supervisor's
+  ``now_ns`` and the receive times it judges (``Received.recv_mono_ns``), the waypoint timeout, the
+  perception-stall timeout, the foreign-commander hold and the frame-to-command latency. Ticks are
+  scheduled on it too. A wall-clock step (NTP, or by hand) moves none of them, so a step back can
+  no longer make every input look fresh (before, ages were wall-clock differences clamped at 0,
+  and a backward step switched the staleness rules off until the wall clock caught up).
+* **Wall** (``time.time_ns()``): every stamp on the bus and in the recording (one host clock; the
+  drivers stamp in it too, and other processes associate by it). Safety events carry monotonic
+  stamps inside the runtime and are published at their wall time (:meth:`RuntimeService._event`).
+  The perception worker's decision time is a wall time as well: it is the step's log time in the
+  recording, and ``oralscan-replay`` rebuilds the joint history and the decision gate from those
+  log times (a backward wall step opens the gate at once, :class:`DecisionGate`).
+
+A joint state or depth frame stamped more than ``safety.staleness.stamp_future_s`` after its
+(wall) receipt time (or ``stamp_past_s`` before it) is malformed input: rejected, counted
+(``messages_rejected``, ``stamps_rejected_*`` in the summary's counters), never used, so one sample
+stamped ahead cannot outrank every truthful one after it.
 """
 
 from __future__ import annotations
@@ -50,19 +63,18 @@ import zenoh
 from oralscan.drivers import bus, protocol
 from oralscan.drivers.protocol import Keys, ProtocolError
 from oralscan.drivers.transforms import so3_exp, so3_log
-from oralscan.runtime.clearance import ClearanceShield, MotionShield
+from oralscan.runtime.clearance import MotionShield
 from oralscan.runtime.kinematics import Kinematics
 from oralscan.runtime.observation import DepthFrame
 from oralscan.runtime.policy import Policy
 from oralscan.runtime.pose_history import JointStateHistory, StampError
 from oralscan.runtime.reach import PlacementReach, check_placement
 from oralscan.runtime.recorder import Recorder, RecordingError
-from oralscan.runtime.registration import PoseCorrector
-from oralscan.runtime.runtime_config import RuntimeConfig, pose_matrix_from_config
+from oralscan.runtime.runtime_config import RuntimeConfig, build_scan_session, pose_matrix_from_config
 from oralscan.runtime.safety import (ProposedCommand, Reaction, ResetRefused, Rule, SafetyEvent,
                                      Supervisor, TcpSafetyConfig, TickInputs, WorkspaceFrame,
                                      stamp_violation)
-from oralscan.runtime.session import DecisionGate, ScanSession
+from oralscan.runtime.session import DecisionGate
 from oralscan.runtime.state_machine import IllegalTransition, ScanState
 from oralscan.runtime.ticker import SampleWindow, Ticker, percentile_summary, set_realtime_priority
 from oralscan.runtime.trajectory import TrajectoryGenerator
@@ -262,8 +274,8 @@ class RuntimeService:
         self.trajectory = TrajectoryGenerator(cfg.trajectory)
         # the clearance shield: its field follows the session's memory (worker thread), the
         # supervisor checks every proposal against it (control loop)
-        self.shield = (ClearanceShield(cfg.workspace, cfg.safety.clearance) if cfg.safety.clearance.enabled
-                       else None)
+        self.session = build_scan_session(cfg, policy, kinematics)  # the one replay rebuilds too
+        self.shield = self.session.shield
         self.supervisor = Supervisor(cfg.safety, self.dt,
                                      follower_acceleration=self.trajectory.follower.ddq_max,
                                      tcp_position=lambda q: kinematics.fk(q, "tcp")[:3, 3],
@@ -272,8 +284,6 @@ class RuntimeService:
         self.setpoint = _LeashedSetpoint(kinematics, cfg.safety.tcp, self.dt,
                                          cfg.control.ik_damping, cfg.control.ik_max_step,
                                          cfg.trajectory.position_margin)
-        corrector = PoseCorrector(cfg.registration) if cfg.registration.enabled else None
-        self.session = ScanSession(policy, kinematics, cfg.session, self.T_world_base, corrector, self.shield)
         self.gate = DecisionGate(cfg.gate)
         self.history = JointStateHistory(cfg.history)
         self.workspace: WorkspaceConfig = cfg.workspace
@@ -308,21 +318,21 @@ class RuntimeService:
         # control-loop state
         self._seen = {"depth": 0, "estop": 0, "contact": 0, "arm": 0, "stranger": 0}
         self._joint_stamp: int | None = None          # stamp of the state in _q_meas (ns)
-        self._depth_valid_recv_ns: int | None = None  # receive time of the newest decodable frame
+        self._depth_valid_recv_mono_ns: int | None = None  # monotonic receipt of the newest valid frame
         self._q_meas: np.ndarray | None = None
         self._dq_meas: np.ndarray | None = None
-        self._joint_recv_ns: int | None = None
+        self._joint_recv_mono_ns: int | None = None   # monotonic receipt of the state in _q_meas
         self._estop = False
         self._contact = False
         self._contact_force: float | None = None   # N, |force| of the arm's latest external wrench
         self._foreign: str | None = None       # the last report of another joint_command publisher
-        self._foreign_until_ns = 0             # ... which stays an input until then (ns)
+        self._foreign_until_ns = 0             # ... which stays an input until then (monotonic ns)
         self._arm_foreign_seen: int | None = None  # the driver's commands_foreign when first seen
         self._first_command_ns: int | None = None
         self._T_goal: np.ndarray | None = None        # where the setpoint is heading, base
         self._waypoints: deque[_Waypoint] = deque()
         self._retract_goal: np.ndarray | None = None  # (4, 4) T_base_tcp the retract heads for
-        self._waypoint_since: int = 0
+        self._waypoint_since: int = 0                 # monotonic ns the current waypoint began
         self._ticks = 0
         self._status_every = max(1, int(round(cfg.control.rate_hz / cfg.recording.status_rate_hz)))
         self._commands_sent = 0
@@ -330,7 +340,7 @@ class RuntimeService:
         # joint states / depth frames refused for a stamp outside safety.staleness.stamp_*_s of
         # their receipt (also in _rejected); counted by the control loop, skipped by the worker
         self._stamps_rejected = {"joint_states": 0, "depth": 0}
-        self._pending_latency: dict[int, int] = {}    # target seq -> depth frame receive time (ns)
+        self._pending_latency: dict[int, int] = {}    # target seq -> depth frame receipt (monotonic ns)
         self._latency_s = SampleWindow(100_000)       # frame-to-command, s; allocated up front
         self._target_seq = 0
         self._last_depth_recv: int | None = None
@@ -343,11 +353,11 @@ class RuntimeService:
 
         # worker state
         self._worker_stop = threading.Event()
-        self._worker_busy_since: int | None = None
+        self._worker_busy_since: int | None = None    # monotonic ns the running step began
         self._perception_s = SampleWindow(100_000)    # perception step cost, s
         self._depth_seen = 0
         self._worker_enabled = threading.Event()
-        self._next_voxels_ns = 0                      # earliest stamp of the next MemoryVoxels
+        self._next_voxels_ns = 0                      # earliest monotonic ns of the next MemoryVoxels
 
         self._final_cloud: threading.Thread | None = None  # publishes the last scan's reconstruction
         self._recorder: Recorder | None = None
@@ -476,7 +486,7 @@ class RuntimeService:
             self.start_scan(params)
         except (ValueError, IllegalTransition) as exc:
             self._event(SafetyEvent(Rule.EXTERNAL_FAULT, Reaction.PASS, f"scan/start refused: {exc}",
-                                    time.time_ns(), active=False))
+                                    time.monotonic_ns(), active=False))
 
     # ------------------------------------------------------------------ scan control (loop thread)
     def start_scan(self, params: dict[str, Any] | None = None) -> None:
@@ -504,8 +514,8 @@ class RuntimeService:
             if self.reach is None or self._reach_centre != tuple(self.workspace.centre):
                 self.reach = self._check_reach()      # a new placement (workspace override)
             self.summary.reach = self.reach.message()
-            self._event(SafetyEvent(Rule.EXTERNAL_FAULT, Reaction.PASS, self.reach.message(), time.time_ns(),
-                                    active=False))
+            self._event(SafetyEvent(Rule.EXTERNAL_FAULT, Reaction.PASS, self.reach.message(),
+                                    time.monotonic_ns(), active=False))
             if not self.reach.ok:
                 raise ValueError(f"the placement is out of the arm's reach: {self.reach.message()}")
         self.supervisor.scan.start()
@@ -522,7 +532,7 @@ class RuntimeService:
         T_pre[:3, 3] += self.T_base_world[:3, :3] @ np.array([0.0, 0.0, self.cfg.control.approach_height])
         q_pre = self._solve_ik(T_pre, "approach pose")
         self._waypoints = deque([_Waypoint("joint", q=q_pre), _Waypoint("cart", T_base_tcp=T_start)])
-        self._waypoint_since = time.time_ns()
+        self._waypoint_since = time.monotonic_ns()
         self._record_scan_start(time.time_ns())
 
     def _record_scan_start(self, now: int) -> None:
@@ -555,9 +565,9 @@ class RuntimeService:
     def reset(self) -> None:
         """Clear a latched fault (operator acknowledgement); refused while the cause persists."""
         try:
-            event = self.supervisor.reset(time.time_ns())
+            event = self.supervisor.reset(time.monotonic_ns())
         except ResetRefused as exc:
-            self._event(SafetyEvent(Rule.RESET, Reaction.PASS, f"reset refused: {exc}", time.time_ns(),
+            self._event(SafetyEvent(Rule.RESET, Reaction.PASS, f"reset refused: {exc}", time.monotonic_ns(),
                                     active=False))
             return
         self._event(event)
@@ -629,7 +639,7 @@ class RuntimeService:
             self._retract_goal = T_now
         self._waypoints = deque([_Waypoint("cart", T_base_tcp=self._retract_goal)])
         self.setpoint.reset()
-        self._waypoint_since = time.time_ns()
+        self._waypoint_since = time.monotonic_ns()
 
     # ------------------------------------------------------------------ control tick (loop thread)
     def _drain_inputs(self) -> None:
@@ -649,16 +659,16 @@ class RuntimeService:
                 self._rejected += 1
                 self._stamps_rejected["joint_states"] += 1
             elif newest is None:
-                newest = stamp, q, dq, rec.recv_ns
+                newest = stamp, q, dq, rec.recv_mono_ns
         if newest is not None and (self._joint_stamp is None or newest[0] > self._joint_stamp):
-            self._joint_stamp, self._q_meas, self._dq_meas, self._joint_recv_ns = newest
+            self._joint_stamp, self._q_meas, self._dq_meas, self._joint_recv_mono_ns = newest
         got = self._depth_latest.get_newer(self._seen["depth"])
         if got is not None:
             self._seen["depth"], rec = got
             try:
                 # only a decodable frame stamped near its receipt counts as fresh depth
                 if stamp_violation(protocol.stamp_ns(rec.decode()), rec.recv_ns, staleness) is None:
-                    self._depth_valid_recv_ns = rec.recv_ns
+                    self._depth_valid_recv_mono_ns = rec.recv_mono_ns
                 else:
                     self._rejected += 1
                     self._stamps_rejected["depth"] += 1
@@ -685,7 +695,7 @@ class RuntimeService:
             self._seen["stranger"], rec = got
             self._foreign = (f"joint_command from {rec.source or 'a publisher without source info'} "
                              "on this runtime's key: another publisher commands the arm")
-            self._foreign_until_ns = rec.recv_ns + _FOREIGN_HOLD_NS
+            self._foreign_until_ns = rec.recv_mono_ns + _FOREIGN_HOLD_NS
         got = self._arm_latest.get_newer(self._seen["arm"])
         if got is not None:
             self._seen["arm"], rec = got
@@ -697,7 +707,7 @@ class RuntimeService:
             else:
                 self._contact_force = float(np.linalg.norm(np.asarray(status.o_f_ext_hat_k, dtype=np.float64)[:3]))
                 if foreign is not None:
-                    self._foreign, self._foreign_until_ns = foreign, rec.recv_ns + _FOREIGN_HOLD_NS
+                    self._foreign, self._foreign_until_ns = foreign, rec.recv_mono_ns + _FOREIGN_HOLD_NS
 
     def _foreign_command(self, status: Any) -> str | None:
         """What an ``ArmStatus`` says about another ``joint_command`` publisher: the driver
@@ -729,7 +739,8 @@ class RuntimeService:
         return dp < self.cfg.control.reach_pos_tol and dr < self.cfg.control.reach_rot_tol
 
     def _joint_target(self, now_ns: int) -> np.ndarray | None:
-        """The follower's joint target this tick, from the scan state (None: stand still)."""
+        """The follower's joint target this tick (``now_ns``: monotonic), from the scan state
+        (None: stand still)."""
         state = self.supervisor.scan.state
         if state in (ScanState.APPROACH, ScanState.RETRACT):
             if not self._waypoints:
@@ -773,7 +784,8 @@ class RuntimeService:
         return None
 
     def _tick(self, deadline_ns: int) -> None:
-        now = time.time_ns()
+        now = time.time_ns()         # wall: the stamps of what this tick publishes
+        mono = time.monotonic_ns()   # monotonic: every age and timeout this tick judges
         self._ticks += 1
         self._drain_inputs()
         proposed = None
@@ -783,22 +795,22 @@ class RuntimeService:
         if self._seeded and self._q_meas is not None \
                 and self.supervisor.status().reaction < Reaction.BRAKE:
             try:
-                q_target = self._joint_target(now)
+                q_target = self._joint_target(mono)
                 state = follower.state
                 sample = self.trajectory.step(state.q if q_target is None else q_target)
                 J = self.kin.jacobian(sample.q, "tcp")
                 proposed = ProposedCommand(sample.q, sample.dq, sample.ddq,
                                            self.kin.fk(sample.q, "tcp")[:3, 3], J @ sample.dq)
             except (ValueError, IllegalTransition) as exc:
-                self._event(self.supervisor.fault("control", str(exc), now))
-        self._check_worker(now)
+                self._event(self.supervisor.fault("control", str(exc), mono))
+        self._check_worker(mono)
         alive = {n: self._watcher.alive(n) for n in self.cfg.safety.staleness.required_drivers}
         decision = self.supervisor.on_tick(TickInputs(
-            now_ns=now, joint_state_stamp_ns=self._joint_recv_ns, q_meas=self._q_meas,
+            now_ns=mono, joint_state_stamp_ns=self._joint_recv_mono_ns, q_meas=self._q_meas,
             dq_meas=self._dq_meas,
             depth_stamp_ns=self._last_depth_recv_ns(),
             alive=alive, contact=self._contact, contact_force=self._contact_force, estop=self._estop,
-            foreign_command=self._foreign if now < self._foreign_until_ns else None, proposed=proposed))
+            foreign_command=self._foreign if mono < self._foreign_until_ns else None, proposed=proposed))
         self._contact = False
         cmd = decision.command
         if cmd is not None:
@@ -825,9 +837,12 @@ class RuntimeService:
             self._publish("status", self._status_msg(now), now)
 
     def _last_depth_recv_ns(self) -> int | None:
-        return self._depth_valid_recv_ns
+        """Monotonic receipt (ns) of the newest valid depth frame, None if none yet."""
+        return self._depth_valid_recv_mono_ns
 
     def _check_worker(self, now: int) -> None:
+        """Fault a perception step that has run longer than ``perception.step_timeout_s`` (``now``:
+        monotonic ns)."""
         since = self._worker_busy_since
         if since is not None and (now - since) * 1e-9 > self.cfg.perception.step_timeout_s:
             self._worker_busy_since = None
@@ -836,17 +851,20 @@ class RuntimeService:
                 f"{self.cfg.perception.step_timeout_s} s", now))
 
     def _event(self, ev: SafetyEvent | None) -> None:
+        """Count, publish and record a safety event. Its ``stamp_ns`` is monotonic (the
+        supervisor's clock); the bus message and the recording get the wall time it happened at."""
         if ev is None:
             return
+        wall_ns = ev.stamp_ns + (time.time_ns() - time.monotonic_ns())
         if ev.reaction >= Reaction.FAULT and ev.active:
             self.summary.faults_total += 1
             self.summary.faults.append(f"{ev.rule.value}: {ev.detail}")
             del self.summary.faults[:-FAULTS_KEPT]  # a service that runs for days: bounded
-        msg = protocol.make(protocol.SAFETY_EVENT, header=protocol.header(ev.stamp_ns, "world"),
+        msg = protocol.make(protocol.SAFETY_EVENT, header=protocol.header(wall_ns, "world"),
                             rule=_RULE_CODES.get(ev.rule, 0), rule_name=ev.rule.value,
                             reaction=_REACTION_CODES[ev.reaction] if ev.active else 0,
                             detail=ev.detail[:1000], value=ev.value, limit=ev.limit)
-        self._publish("safety", msg, ev.stamp_ns)
+        self._publish("safety", msg, wall_ns)
 
     def _publish_tf_static(self, now: int) -> None:
         """The fixed transforms once, latched on ``/tf_static``: world → base (mount), flange →
@@ -937,7 +955,7 @@ class RuntimeService:
                 self._worker_busy_since = None
 
     def _worker_fault(self, text: str) -> None:
-        self._event(self.supervisor.fault("perception", text, time.time_ns()))
+        self._event(self.supervisor.fault("perception", text, time.monotonic_ns()))
 
     def _perceive(self, rec: bus.Received) -> None:
         try:
@@ -974,7 +992,7 @@ class RuntimeService:
             return
         if self.session.done or self.supervisor.scan.state is not ScanState.SCANNING:
             return
-        self._worker_busy_since = now
+        self._worker_busy_since = time.monotonic_ns()
         t0 = time.perf_counter()
         record = self.session.step(DepthFrame(stamp, depth, K), self.history)
         self._perception_s.append(time.perf_counter() - t0)
@@ -982,14 +1000,15 @@ class RuntimeService:
             return
         self.gate.mark(now)
         T_base_target = self.T_base_world @ record.T_target
-        action_ok = self.supervisor.check_action(record.action_raw, now)
+        mono = time.monotonic_ns()  # the verdicts' event stamps (the supervisor's clock)
+        action_ok = self.supervisor.check_action(record.action_raw, mono)
         workspace = WorkspaceFrame((self.T_base_world @ np.r_[self.workspace.centre_array, 1.0])[:3],
                                    self.T_base_world[:3, :3])
-        target_ok = self.supervisor.check_target(T_base_target, workspace, now)
+        target_ok = self.supervisor.check_target(T_base_target, workspace, mono)
         rejected = not (action_ok.ok and target_ok.ok and record.action_valid)
         if not rejected:
             self._target_seq = self._target_slot.seq + 1
-            self._pending_latency[self._target_seq] = rec.recv_ns
+            self._pending_latency[self._target_seq] = rec.recv_mono_ns
             self._target_slot.put(T_base_target)
         for verdict in (action_ok, target_ok):
             if verdict.event is not None:
@@ -1029,9 +1048,10 @@ class RuntimeService:
         """Worker: the memory's occupied and frontier voxels (MemoryVoxels), at most
         ``recording.memory_voxels_rate_hz`` and at the scan's last step."""
         rate, memory = self.cfg.recording.memory_voxels_rate_hz, self.session.memory
-        if rate <= 0 or memory is None or (now < self._next_voxels_ns and record.termination is None):
+        mono = time.monotonic_ns()  # the rate limit's clock
+        if rate <= 0 or memory is None or (mono < self._next_voxels_ns and record.termination is None):
             return
-        self._next_voxels_ns = now + int(1e9 / rate)
+        self._next_voxels_ns = mono + int(1e9 / rate)
         occupied, frontier = memory_voxel_indices(memory.states())
         ws = memory.workspace
         self._publish("voxels", protocol.memory_voxels(record.frame_stamp_ns, record.step, ws.grid_origin,
@@ -1189,7 +1209,7 @@ class RuntimeService:
 
     async def _shutdown(self) -> None:
         if self.supervisor.scan.state in (ScanState.SCANNING, ScanState.APPROACH, ScanState.RETRACT):
-            self._event(self.supervisor.fault("shutdown", "service stopping", time.time_ns()))
+            self._event(self.supervisor.fault("shutdown", "service stopping", time.monotonic_ns()))
             deadline = time.monotonic() + 2.0
             while not self._fault_settled() and time.monotonic() < deadline:
                 await asyncio.sleep(self.dt)

@@ -37,8 +37,9 @@ so a scanner that never sees a surface ends as far too.
 
 Step rule (:class:`DecisionGate`): the next decision is taken once the arm has reached the
 previous target within (``pos_tol``, ``rot_tol``) or ``max_wait`` has passed since the last
-decision, and never sooner than ``min_period`` (0.05 s: at most 20 Hz). Every loop asks the
-same gate before calling :meth:`ScanSession.step`.
+decision, and never sooner than ``min_period`` (0.05 s: at most 20 Hz); a decision time before
+the last one (the live worker's wall clock stepped back) opens it, rather than closing it until
+the clock catches up. Every loop asks the same gate before calling :meth:`ScanSession.step`.
 """
 
 from __future__ import annotations
@@ -123,6 +124,8 @@ class DecisionGate:
         if self._last_ns is None:
             return GateState.FIRST
         elapsed = (int(now_ns) - self._last_ns) * 1e-9
+        if elapsed < 0.0:  # the clock stepped back (the live worker's wall clock): do not wait for it
+            return GateState.TIMEOUT
         if elapsed < self.cfg.min_period:
             return GateState.WAIT_PERIOD
         if T_target is None:

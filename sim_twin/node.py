@@ -23,9 +23,23 @@ where ``t0`` is fixed at the first physics step, so joint-state stamps and depth
 exactly consistent (both are ``t0 +`` the simulation time of the state they show). The arm is paced
 to the wall clock 1 ms per read, but a read that comes late is not made up for (the robot's
 :class:`~oralscan.drivers.fr3.robot_interface.Pacer` restarts its schedule), so on an overloaded
-host simulation time — and with it every twin stamp — falls behind the host clock; the runtime
-never compares a stamp with its own clock (staleness is judged by receive time, capture poses by
-stamps only), so this changes nothing but the recorded publish times.
+host simulation time — and with it every twin stamp — falls behind the host clock (6–72 s over a
+scan measured on the loaded 2-core VM). The runtime judges every age by its own monotonic receive
+times (never by a stamp), looks capture poses up by stamps only, and compares a stamp with its
+wall-clock receipt only for the stamp tolerance (``twin.toml`` allows ``stamp_past_s`` = a day),
+so the lag changes nothing but the header stamps and the recorded publish times.
+
+Why the twin does not stamp in host wall time at publish: the capture-pose lookup needs the
+joint-state stamps and the depth stamps to be *one* function of simulation time (a frame rendered
+from the state at simulation time ``s`` must carry the stamp of that state). The joint states are
+stamped by the production FR3 driver, whose :class:`~oralscan.drivers.fr3.driver.BusClock` maps
+robot time to the bus with an offset that may rise only by ``clock_drift`` (at most 1 %) per second
+of robot time — right for the real arm, whose clock runs at real rate, and the reason successive
+stamps stay exactly 1 ms apart. A twin that re-anchored its stamps to the host clock whenever it
+fell behind would jump that offset by the lag (tens of ms per stall); the driver would not follow,
+and the two stamp streams would part. Doing it right means giving the driver a second, jump-
+following clock mapping for simulated robots, or making the twin's robot time host-anchored (its
+streamer's setpoint ages would then count host stalls) — a driver change left for its owner.
 
 Fault injection (tests, demonstrations): the query ``<ns>/twin/inject`` with a ``std_msgs/String``
 payload ``pause_depth`` / ``resume_depth`` (the scanner keeps its liveliness but sends no frames)
@@ -159,6 +173,9 @@ def inject_key(namespace: str) -> str:
 
 class SimClock:
     """Bus time of the twin: ``t0 + simulation time``, ``t0`` fixed at the first call.
+
+    It falls behind the host clock whenever the simulation runs slower than real time; see the
+    module docstring for why the twin keeps it (one stamp function for joint states and frames).
 
     Args:
         world: the world whose ``time_ns`` (int ns of simulation time) is mapped.
