@@ -16,7 +16,7 @@ import pytest
 
 from oralscan.drivers import protocol
 from oralscan.runtime import replay as replay_mod
-from oralscan.runtime.recorder import Recorder, read_raw
+from oralscan.runtime.recorder import Recorder, read_messages, read_raw
 from oralscan.runtime.replay import ReplayError, replay
 
 from test_service_twin import twin_scan
@@ -39,12 +39,33 @@ def _rewrite(src: Path, dst: Path, topic: str, index: int, change) -> None:
 def test_replay_of_recorded_scan_has_no_differences():
     scan = twin_scan()
     assert scan.returncode == 0, scan.output
+    start = next(read_messages(scan.mcap, ["/oralscan/runtime/scan/start"]))
+    assert json.loads(start.msg.data)["config"]["registration"]["enabled"] is True  # corrector on
     report = replay(scan.mcap)
     assert report.scans == 1
     assert report.steps_recorded >= 1
     assert report.steps_replayed == report.steps_recorded
+    assert report.memory_checked >= 1        # the memory itself, not only the decisions
     assert report.differences == []
     assert report.max_abs_error < 1e-9
+
+
+def test_replay_without_the_recorded_corrector_differs(tmp_path):
+    """The same recording replayed with the corrector switched off in its scan-start record
+    (what the replay did before it built its session as the service does) does not reproduce
+    the memory: so the faithful replay above really reran the corrector."""
+    scan = twin_scan()
+    stripped = tmp_path / "no-corrector.mcap"
+
+    def change(msg):
+        params = json.loads(msg.data)
+        params["config"]["registration"]["enabled"] = False
+        return dataclasses.replace(msg, data=json.dumps(params))
+    _rewrite(scan.mcap, stripped, "/oralscan/runtime/scan/start", 0, change)
+    report = replay(stripped)
+    assert report.differences
+    assert {d.field for d in report.differences} & {"memory occupied voxels", "memory frontier voxels",
+                                                    "raw_action", "target_pose"}
 
 
 def test_cli_exit_codes(capsys, tmp_path):

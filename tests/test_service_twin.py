@@ -1,7 +1,7 @@
 """Integration: ``oralscan-runtime --robot twin --once`` against the twin over real Zenoh loopback.
 
-One scan (``--horizon 10``) is run per test session (:func:`twin_scan`, shared with
-``test_replay.py``). The test's own Zenoh session listens on a free loopback port that the
+One scan (``--horizon 10``, the shipped twin.toml with ``[registration] enabled``) is run per test
+session (:func:`twin_scan`, shared with ``test_replay.py``). The test's own Zenoh session listens on a free loopback port that the
 runtime connects to, and records every ``joint_command`` the runtime sends.
 
 Staleness thresholds: the shipped twin.toml's ``joint_state_hold_s = 0.2`` /
@@ -40,6 +40,7 @@ from oralscan.runtime.trajectory import TrajectoryGenerator
 
 HORIZON = 10
 DT = 0.01
+REGISTRATION_ON = "\n[registration]\nenabled = true            # the integration scan runs the pose corrector\n"
 
 
 @dataclass(frozen=True)
@@ -61,7 +62,8 @@ def twin_scan() -> TwinScan:
     """Run the scan once per test process (``test_replay.py`` reuses it)."""
     root = Path(tempfile.mkdtemp(prefix="oralscan-twin-scan-"))
     cfg = root / "twin.toml"
-    cfg.write_text((CONFIG_DIR / "twin.toml").read_text())
+    # with the pose corrector on: test_replay.py shows such a recording replays faithfully
+    cfg.write_text((CONFIG_DIR / "twin.toml").read_text() + REGISTRATION_ON)
     port = free_port()
     keys = Keys()
     commands: list[tuple[int, np.ndarray, np.ndarray]] = []
