@@ -128,6 +128,8 @@ def main(argv: list[str] | None = None) -> int:
     print(row("  of which timer wake-up", c["wake"]))
     print(row("period jitter |dT - 10 ms|", c["jitter"]))
     print(row("tick cost", c["duration"]))
+    if "cpu" in c:
+        print(row("  of which CPU (thread time)", c["cpu"]))
     print(row("perception-policy step", s["perception"]["step"]))
     print(row("depth frame -> command", s["latency"]["frame_to_command"]))
     if s["faults"]:

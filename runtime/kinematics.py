@@ -12,6 +12,7 @@ An instance holds one Pinocchio ``Data`` and is not thread-safe: use one per thr
 
 from __future__ import annotations
 
+import threading
 from pathlib import Path
 from typing import NamedTuple
 
@@ -98,9 +99,31 @@ class Kinematics:
             self._set_child_frame("fr3_flange", ("scanner", "scanner_mount"),
                                   _transform("T_flange_scanner", T_flange_scanner))
         self._set_child_frame("scanner", ("tcp", "tcp_joint"), T_st)
-        self.data = self.model.createData()
+        self._local = threading.local()   # pinocchio Data per thread: see :attr:`data`
         self.q_min = np.array(self.model.lowerPositionLimit, dtype=float)
         self.q_max = np.array(self.model.upperPositionLimit, dtype=float)
+
+    @property
+    def data(self) -> pin.Data:
+        """The pinocchio work space of the calling thread. One object is shared by threads (the
+        service's control tick, perception worker and telemetry thread); a single Data would let
+        one thread's ``forwardKinematics`` land between another's ``forwardKinematics`` and
+        ``updateFramePlacement`` (the GIL may switch between the two calls) and give it the
+        other's pose."""
+        data = getattr(self._local, "data", None)
+        if data is None:
+            data = self._local.data = self.model.createData()
+        return data
+
+    def __getstate__(self) -> dict:
+        """Pickle / copy without the per-thread work spaces (each process makes its own)."""
+        state = self.__dict__.copy()
+        del state["_local"]
+        return state
+
+    def __setstate__(self, state: dict) -> None:
+        self.__dict__.update(state)
+        self._local = threading.local()
 
     # -- frames ------------------------------------------------------------------------
     def _fid(self, frame: str) -> int:
@@ -146,8 +169,9 @@ class Kinematics:
         """
         q = _vector("q", q, 7)
         fid = self._fid(frame)
-        pin.forwardKinematics(self.model, self.data, q)
-        return pin.updateFramePlacement(self.model, self.data, fid).homogeneous.copy()
+        data = self.data
+        pin.forwardKinematics(self.model, data, q)
+        return pin.updateFramePlacement(self.model, data, fid).homogeneous.copy()
 
     def jacobian(self, q: np.ndarray, frame: str = "tcp") -> np.ndarray:
         """Frame Jacobian in ``LOCAL_WORLD_ALIGNED``: the frame origin's linear velocity and the
@@ -201,11 +225,12 @@ class Kinematics:
         max_step = _positive("max_step", max_step)
         w = _positive("rotation_weight", rotation_weight)
         fid = self._fid(frame)
-        pin.forwardKinematics(self.model, self.data, q)
-        current = pin.updateFramePlacement(self.model, self.data, fid)
+        data = self.data
+        pin.forwardKinematics(self.model, data, q)
+        current = pin.updateFramePlacement(self.model, data, fid)
         S = np.array([1.0, 1.0, 1.0, w, w, w])
         err = S * pin.log6(current.actInv(pin.SE3(T))).vector
-        J = S[:, None] * pin.computeFrameJacobian(self.model, self.data, q, fid, pin.LOCAL)
+        J = S[:, None] * pin.computeFrameJacobian(self.model, data, q, fid, pin.LOCAL)
         if bounds is None:
             dq = J.T @ np.linalg.solve(J @ J.T + damping * damping * np.eye(6), err)
             biggest = np.abs(dq).max()

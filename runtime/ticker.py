@@ -94,7 +94,9 @@ class TickStats:
     """Per-tick timing of one periodic loop, over the most recent ``window`` ticks.
 
     lateness_s: callback start − scheduled deadline, s. wake_s: timer-thread wake-up −
-    deadline, s (the OS's share of the lateness). duration_s: callback run time, s.
+    deadline, s (the OS's share of the lateness). duration_s: callback run time (wall), s.
+    cpu_s: the callback's CPU time on its thread (``time.thread_time``), s: duration minus the
+    time it waited for the GIL or for a core.
     ticks / overruns / late_over_2ms: totals since start (ints, never reset); overruns are
     ticks skipped because the previous one was still running. The percentile windows (default
     200,000 ticks = 33 min at 100 Hz) are :class:`SampleWindow` rings allocated up front, so a
@@ -106,16 +108,19 @@ class TickStats:
         self.lateness_s = SampleWindow(window)
         self.wake_s = SampleWindow(window)
         self.duration_s = SampleWindow(window)
+        self.cpu_s = SampleWindow(window)
         self.ticks = 0
         self.overruns = 0
         self.late_over_2ms = 0
 
-    def add(self, lateness: float, duration: float, wake: float = 0.0) -> None:
+    def add(self, lateness: float, duration: float, wake: float = 0.0, cpu: float | None = None) -> None:
         self.ticks += 1
         self.late_over_2ms += lateness > 2e-3
         self.lateness_s.append(lateness)
         self.duration_s.append(duration)
         self.wake_s.append(wake)
+        if cpu is not None:
+            self.cpu_s.append(cpu)
 
     def summary(self) -> dict[str, object]:
         """Lateness (total and its wake-up part), duration percentiles (ms), overruns, ticks later
@@ -129,6 +134,7 @@ class TickStats:
             "lateness": percentile_summary(late),
             "wake": percentile_summary(self.wake_s),
             "duration": percentile_summary(self.duration_s),
+            "cpu": percentile_summary(self.cpu_s),
             "jitter": percentile_summary(np.abs(np.diff(late)) if late.size > 1 else []),
         }
 
@@ -199,10 +205,11 @@ class Ticker:
         if callback is None:  # stopped while this tick was queued on the loop
             self._busy.clear()
             return
-        start = time.monotonic_ns()
+        start, cpu0 = time.monotonic_ns(), time.thread_time_ns()
         try:
             callback(deadline_ns)
         finally:
-            end = time.monotonic_ns()
-            self.stats.add((start - deadline_ns) / 1e9, (end - start) / 1e9, (woke_ns - deadline_ns) / 1e9)
+            end, cpu1 = time.monotonic_ns(), time.thread_time_ns()
+            self.stats.add((start - deadline_ns) / 1e9, (end - start) / 1e9, (woke_ns - deadline_ns) / 1e9,
+                           (cpu1 - cpu0) / 1e9)
             self._busy.clear()
