@@ -43,7 +43,9 @@ Clocks — two, each for one job:
 A joint state or depth frame stamped more than ``safety.staleness.stamp_future_s`` after its
 (wall) receipt time (or ``stamp_past_s`` before it) is malformed input: rejected, counted
 (``messages_rejected``, ``stamps_rejected_*`` in the summary's counters), never used, so one sample
-stamped ahead cannot outrank every truthful one after it.
+stamped ahead cannot outrank every truthful one after it. How far the arm's stamps trailed their
+receipt is kept too (``joint_stamp_lag_max_s`` in the counters): about 0 for the FR3, and the lag of
+a twin that runs slower than real time (it stamps in simulation time, ``sim_twin/node.py``).
 """
 
 from __future__ import annotations
@@ -356,6 +358,7 @@ class RuntimeService:
         self._q_meas: np.ndarray | None = None
         self._dq_meas: np.ndarray | None = None
         self._joint_recv_mono_ns: int | None = None   # monotonic receipt of the state in _q_meas
+        self._joint_stamp_lag_max_ns = 0              # largest wall receipt − stamp of a used state
         self._estop = False
         self._contact = False
         self._contact_force: float | None = None   # N, |force| of the arm's latest external wrench
@@ -387,6 +390,8 @@ class RuntimeService:
         # worker state
         self._worker_stop = threading.Event()
         self._worker_busy_since: int | None = None    # monotonic ns the running step began
+        self._worker_log_ns: int | None = None        # wall decision time of the running step: the
+                                                      # log time of what it will publish (recorder)
         self._perception_s = SampleWindow(100_000)    # perception step cost, s
         self._depth_seen = 0
         self._worker_enabled = threading.Event()
@@ -696,6 +701,9 @@ class RuntimeService:
                 self._stamps_rejected["joint_states"] += 1
             elif newest is None:
                 newest = stamp, q, dq, d.rec.recv_mono_ns
+                # how far the arm's stamps trail the host clock: ~0 for the FR3, and growing for
+                # a twin that runs slower than real time (it stamps in its own time, sim_twin/node.py)
+                self._joint_stamp_lag_max_ns = max(self._joint_stamp_lag_max_ns, d.rec.recv_ns - stamp)
         if newest is not None and (self._joint_stamp is None or newest[0] > self._joint_stamp):
             self._joint_stamp, self._q_meas, self._dq_meas, self._joint_recv_mono_ns = newest
         got = self._depth_latest.get_newer(self._seen["depth"])
@@ -1007,6 +1015,7 @@ class RuntimeService:
                 self._loop.call_soon_threadsafe(self._worker_fault, f"{type(exc).__name__}: {exc}")
             finally:
                 self._worker_busy_since = None
+                self._worker_log_ns = None
 
     def _worker_fault(self, text: str) -> None:
         self._event(self.supervisor.fault("perception", text, time.monotonic_ns()))
@@ -1050,6 +1059,7 @@ class RuntimeService:
             return
         if self.session.done or self.supervisor.scan.state is not ScanState.SCANNING:
             return
+        self._worker_log_ns = now                     # before the step: the recorder holds back
         self._worker_busy_since = time.monotonic_ns()
         t0 = time.perf_counter()
         record = self.session.step(DepthFrame(stamp, depth, K), self.history)
@@ -1121,10 +1131,15 @@ class RuntimeService:
 
         Items are put by several threads, each stamped just before its put, so they can arrive a
         little out of order; they wait ``recording.reorder_window_s`` in a heap and leave it
-        sorted. One that arrives later than that is still written (counted in ``late_records``).
+        sorted. The perception worker's outputs are logged at their decision time (the time
+        ``oralscan-replay`` replays them at), taken before a step that can run longer than the
+        window (the pose corrector on a loaded host): while a step runs (at most
+        ``perception.step_timeout_s``) nothing logged at or after its decision time is written.
+        One that still arrives late is written (counted in ``late_records``).
         """
         self._background_priority()
         window_ns = int(self.cfg.recording.reorder_window_s * 1e9)
+        step_timeout_ns = int(self.cfg.perception.step_timeout_s * 1e9)
         heap: list[tuple[int, int, tuple]] = []
         order = 0
         last_written = -1
@@ -1137,7 +1152,11 @@ class RuntimeService:
             for item in self._record_ring.drain():
                 heapq.heappush(heap, (item[4], order, item))
                 order += 1
-            horizon = time.time_ns() - window_ns
+            wall = time.time_ns()
+            horizon = wall - window_ns
+            held = self._worker_log_ns                # one read: the worker clears it
+            if held is not None and wall - held < step_timeout_ns:
+                horizon = min(horizon, held - 1)
             while heap and (stop or heap[0][0] <= horizon):
                 t, _, (kind, key, typename, payload, _) = heapq.heappop(heap)
                 if kind == "rotate":
@@ -1303,6 +1322,7 @@ class RuntimeService:
                       **{f"stamps_rejected_{k}": n for k, n in self._stamps_rejected.items()},
                       "joint_states": self._joint_latest.seq, "depth_frames": self._depth_latest.seq,
                       "record_ring_dropped": self._record_ring.dropped,
+                      "joint_stamp_lag_max_s": self._joint_stamp_lag_max_ns * 1e-9,
                       "late_records": self._late_records}
         if self.session.steps and not s.steps:
             s.steps = self.session.steps

@@ -27,7 +27,8 @@ host simulation time — and with it every twin stamp — falls behind the host 
 scan measured on the loaded 2-core VM). The runtime judges every age by its own monotonic receive
 times (never by a stamp), looks capture poses up by stamps only, and compares a stamp with its
 wall-clock receipt only for the stamp tolerance (``twin.toml`` allows ``stamp_past_s`` = a day),
-so the lag changes nothing but the header stamps and the recorded publish times.
+so the lag changes nothing but the header stamps and the recorded publish times. The runtime
+reports the largest lag it saw (``joint_stamp_lag_max_s`` in ``runtime_summary.json``'s counters).
 
 Why the twin does not stamp in host wall time at publish: the capture-pose lookup needs the
 joint-state stamps and the depth stamps to be *one* function of simulation time (a frame rendered

@@ -201,12 +201,14 @@ def test_timing_report_present():
     scan = twin_scan()
     s = json.loads((scan.run_dir / "runtime_summary.json").read_text())
     c = s["control"]
-    for key in ("ticks", "overruns", "late_over_2ms", "lateness", "wake", "duration", "jitter"):
+    for key in ("ticks", "overruns", "late_over_2ms", "lateness", "wake", "duration", "cpu", "jitter"):
         assert key in c
     assert c["ticks"] > 100
     for key in ("p50_ms", "p99_ms", "max_ms"):
-        assert np.isfinite(c["lateness"][key]) and np.isfinite(c["jitter"][key])
-    assert s["perception"]["step"]["n"] == s["steps"]
+        assert np.isfinite(c["lateness"][key]) and np.isfinite(c["jitter"][key]) and np.isfinite(c["cpu"][key])
+    # every session step is timed: the decisions and the frames it dropped (the corrector's too)
+    assert s["perception"]["step"]["n"] == s["steps"] + sum(s["perception"]["drops"].values())
+    assert s["counters"]["joint_stamp_lag_max_s"] >= 0.0   # the twin's stamps trail the host clock
     assert s["latency"]["frame_to_command"]["n"] >= 1
     print(f"\ntiming (this host, load {os.getloadavg()[0]:.1f}): ticks {c['ticks']}, overruns "
           f"{c['overruns']}, late>2ms {c['late_over_2ms']}, lateness p50/p99 {c['lateness']['p50_ms']:.3f}/"
