@@ -477,7 +477,7 @@ def _check_finite_tree(root: str, typename: str, msg: Any, path: str) -> None:
             if sub_kind == Nodetype.BASE:
                 if sub_arg[0].startswith("float"):
                     values = np.asarray(value)
-                    if not np.all(np.isfinite(values)):
+                    if not np.isfinite(values).all():
                         _fail(root, f"{where} holds non-finite values {values[~np.isfinite(values)][:3]}")
             elif sub_kind == Nodetype.NAME:
                 for i, item in enumerate(value):
@@ -813,7 +813,7 @@ def camera_info_arrays(msg: Any) -> tuple[int, np.ndarray, int, int]:
 
 def _check_transform(T: Any) -> np.ndarray:
     T = np.asarray(T, dtype=np.float64)
-    if T.shape != (4, 4) or not np.all(np.isfinite(T)):
+    if T.shape != (4, 4) or not np.isfinite(T).all():
         raise ProtocolError(f"transform must be a finite (4, 4) array, got shape {T.shape}")
     R = T[:3, :3]
     if (not np.allclose(T[3], [0, 0, 0, 1], atol=1e-9)

@@ -43,7 +43,7 @@ def _vector(name: str, x, n: int) -> np.ndarray:
     x = np.asarray(x, dtype=float)
     if x.shape != (n,):
         raise ValueError(f"{name} must have shape ({n},), got {x.shape}")
-    if not np.all(np.isfinite(x)):
+    if not np.isfinite(x).all():
         raise ValueError(f"{name} must be finite, got {x}")
     return x
 
@@ -52,7 +52,7 @@ def _transform(name: str, T) -> np.ndarray:
     T = np.asarray(T, dtype=float)
     if T.shape != (4, 4):
         raise ValueError(f"{name} must have shape (4, 4), got {T.shape}")
-    if not np.all(np.isfinite(T)):
+    if not np.isfinite(T).all():
         raise ValueError(f"{name} must be finite")
     R = T[:3, :3]
     if (np.abs(R.T @ R - np.eye(3)).max() > 1e-6 or np.linalg.det(R) < 0
@@ -100,6 +100,7 @@ class Kinematics:
                                   _transform("T_flange_scanner", T_flange_scanner))
         self._set_child_frame("scanner", ("tcp", "tcp_joint"), T_st)
         self._local = threading.local()   # pinocchio Data per thread: see :attr:`data`
+        self._fids: dict[str, int] = {}    # frame name or alias -> pinocchio frame id
         self.q_min = np.array(self.model.lowerPositionLimit, dtype=float)
         self.q_max = np.array(self.model.upperPositionLimit, dtype=float)
 
@@ -127,10 +128,14 @@ class Kinematics:
 
     # -- frames ------------------------------------------------------------------------
     def _fid(self, frame: str) -> int:
-        name = _ALIASES.get(frame, frame)
+        fid = self._fids.get(frame) if isinstance(frame, str) else None
+        if fid is not None:  # looked up before (the control tick asks for the same few every tick)
+            return fid
+        name = _ALIASES.get(frame, frame) if isinstance(frame, str) else frame
         if not isinstance(name, str) or not self.model.existFrame(name):
             raise ValueError(f"frame must be 'tcp', 'flange', 'scanner' or a URDF link name, got {frame!r}")
-        return self.model.getFrameId(name)
+        fid = self._fids[frame] = self.model.getFrameId(name)
+        return fid
 
     def _urdf_relative(self, parent: str, child: str) -> np.ndarray:
         fp = self.model.frames[self.model.getFrameId(parent)]

@@ -535,7 +535,7 @@ def envelope_violations(cmd: tuple[np.ndarray, np.ndarray, np.ndarray],
         jerk-bounded motion can differ from it).
     """
     q, dq, ddq, q0, dq0, ddq0 = (np.atleast_2d(np.asarray(a, dtype=np.float64)) for a in (*cmd, *prev))
-    if not all(np.all(np.isfinite(a)) for a in (q, dq, ddq, q0, dq0, ddq0)):
+    if not all(np.isfinite(a).all() for a in (q, dq, ddq, q0, dq0, ddq0)):  # .all(): the hot path
         return [(Rule.COMMAND_INVALID, "command is not finite")]
     vt, at = cfg.velocity_tolerance, cfg.acceleration_tolerance
     lower, upper = velocity_limits(np.clip(q, Q_MIN, Q_MAX))
@@ -587,7 +587,7 @@ class _Stopper:
 
         Returns (q, dq, ddq) each (K, 7), the last sample at rest; None if ruckig refuses.
         """
-        if not (np.any(cmd.dq) or np.any(cmd.ddq)):
+        if not (cmd.dq.any() or cmd.ddq.any()):
             return cmd.q[None].copy(), np.zeros((1, 7)), np.zeros((1, 7))
         self._inp.current_position = cmd.q
         self._inp.current_velocity = cmd.dq
@@ -622,7 +622,7 @@ def _box_violation(p_base: np.ndarray, ws: WorkspaceFrame, cfg: WorkspaceSafetyC
     """Is the TCP position p_base (3,) m outside the box or the d_out ball (plus tolerance)?"""
     rel_world = np.asarray(ws.R_base_world).T @ (p_base - np.asarray(ws.p_base_centre))
     half = np.asarray(cfg.half_extents)
-    if np.any(np.abs(rel_world) > half + tolerance):
+    if (np.abs(rel_world) > half + tolerance).any():
         return (Rule.TARGET_WORKSPACE_BOX,
                 f"TCP offset {np.round(rel_world, 4).tolist()} m from the dental centre is outside "
                 f"the box ±{list(cfg.half_extents)} m")
@@ -905,7 +905,7 @@ class Supervisor:
             elif age > _ns(st.joint_state_hold_s):
                 active[Rule.JOINT_STATE_STALE] = (Reaction.HOLD, f"joint state {age / 1e6:.1f} ms old")
             q, dq = _vec(inputs.q_meas, 7), _vec(inputs.dq_meas, 7)
-            if q is None or dq is None or not (np.all(np.isfinite(q)) and np.all(np.isfinite(dq))):
+            if q is None or dq is None or not (np.isfinite(q).all() and np.isfinite(dq).all()):
                 active[Rule.JOINT_STATE_INVALID] = (
                     Reaction.FAULT, "measured joint state is not 7 finite positions and velocities")
         if self.scan.state is ScanState.SCANNING:
@@ -921,7 +921,7 @@ class Supervisor:
         cfg = self.config
         q, dq, ddq = _vec(p.q, 7), _vec(p.dq, 7), _vec(p.ddq, 7)
         pos, twist = _vec(p.tcp_position, 3), _vec(p.tcp_twist, 6)
-        if any(a is None or not np.all(np.isfinite(a)) for a in (q, dq, ddq, pos, twist)):
+        if any(a is None or not np.isfinite(a).all() for a in (q, dq, ddq, pos, twist)):
             return [(Rule.COMMAND_INVALID, "proposal is not finite arrays of shapes (7,)x3, (3,), (6,)")]
         out = self._joint_violations(JointCommand(q, dq, ddq))
         tc = cfg.tcp
@@ -952,7 +952,7 @@ class Supervisor:
         if self._tcp_position is None:
             return False
         last = _vec(self._tcp_position(self._last.q), 3)
-        if last is None or not np.all(np.isfinite(last)):
+        if last is None or not np.isfinite(last).all():
             return False
         new, old = (_outside(p, self._workspace, self.config.workspace) for p in (pos, last))
         return new[0] <= old[0] and new[1] <= old[1]

@@ -61,7 +61,7 @@ def velocity_limits(q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     q = np.asarray(q, dtype=float)
     if q.ndim < 1 or q.shape[-1] != 7:
         raise ValueError(f"q must have shape (..., 7), got {q.shape}")
-    if not np.all(np.isfinite(q)):
+    if not np.isfinite(q).all():
         raise ValueError(f"q must be finite, got {q}")
     upper = np.minimum(DQ_MAX, np.maximum(0.0, -PV_C + np.sqrt(np.maximum(0.0, PV_K * (PV_A_UPPER - q)))))
     lower = np.maximum(-DQ_MAX, np.minimum(0.0, PV_C - np.sqrt(np.maximum(0.0, PV_K * (PV_A_LOWER + q)))))

@@ -121,7 +121,7 @@ def _check(name: str, x, shape: tuple[int, ...]) -> np.ndarray:
     x = np.asarray(x, dtype=float)
     if x.shape != shape:
         raise ValueError(f"{name} must have shape {shape}, got {x.shape}")
-    if not np.all(np.isfinite(x)):
+    if not np.isfinite(x).all():
         raise ValueError(f"{name} must be finite, got {x}")
     return x
 
@@ -205,7 +205,7 @@ class JointFollower:
     def at_rest(self, tol: float = 1e-9) -> bool:
         """True if every joint's |dq| and |ddq| are below ``tol``."""
         self._require_reset()
-        return bool(np.all(np.abs(self._dq) <= tol) and np.all(np.abs(self._ddq) <= tol))
+        return bool((np.abs(self._dq) <= tol).all() and (np.abs(self._ddq) <= tol).all())
 
     def _require_reset(self) -> None:
         if self._q is None:
