@@ -975,8 +975,8 @@ class Supervisor:
         plans = [self._hold.plan(c, self.dt), self._brake.plan(c, self.dt)]
         if any(plan is None for plan in plans):
             return out + [(Rule.COMMAND_STOPPING, "no stop can be planned from this command")]
-        rows = [np.vstack([x[None], plans[0][k], plans[1][k]]) for k, x in enumerate((c.q, c.dq, c.ddq))]
-        prevs = [np.vstack([y[None], x[None], plans[0][k][:-1], x[None], plans[1][k][:-1]])
+        rows = [np.concatenate((x[None], plans[0][k], plans[1][k])) for k, x in enumerate((c.q, c.dq, c.ddq))]
+        prevs = [np.concatenate((y[None], x[None], plans[0][k][:-1], x[None], plans[1][k][:-1]))
                  for k, (x, y) in enumerate(zip((c.q, c.dq, c.ddq), (last.q, last.dq, last.ddq)))]
         if not envelope_violations(rows, prevs, self.dt, cfg):  # the common case: one check for all
             return out
