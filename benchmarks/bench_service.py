@@ -131,6 +131,8 @@ def main(argv: list[str] | None = None) -> int:
     if "cpu" in c:
         print(row("  of which CPU (thread time)", c["cpu"]))
     print(row("perception-policy step", s["perception"]["step"]))
+    if "step_cpu" in s["perception"]:
+        print(row("  of which CPU (thread time)", s["perception"]["step_cpu"]))
     print(row("depth frame -> command", s["latency"]["frame_to_command"]))
     if s["faults"]:
         print("faults: " + "; ".join(s["faults"]))

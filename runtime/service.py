@@ -392,7 +392,8 @@ class RuntimeService:
         self._worker_busy_since: int | None = None    # monotonic ns the running step began
         self._worker_log_ns: int | None = None        # wall decision time of the running step: the
                                                       # log time of what it will publish (recorder)
-        self._perception_s = SampleWindow(100_000)    # perception step cost, s
+        self._perception_s = SampleWindow(100_000)    # perception step cost, s (wall)
+        self._perception_cpu_s = SampleWindow(100_000)  # ... its CPU time on the worker thread, s
         self._depth_seen = 0
         self._worker_enabled = threading.Event()
         self._next_voxels_ns = 0                      # earliest monotonic ns of the next MemoryVoxels
@@ -1061,9 +1062,10 @@ class RuntimeService:
             return
         self._worker_log_ns = now                     # before the step: the recorder holds back
         self._worker_busy_since = time.monotonic_ns()
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.thread_time()
         record = self.session.step(DepthFrame(stamp, depth, K), self.history)
         self._perception_s.append(time.perf_counter() - t0)
+        self._perception_cpu_s.append(time.thread_time() - c0)
         if record is None:
             return
         self.gate.mark(now)
@@ -1315,6 +1317,7 @@ class RuntimeService:
         if self.ticker is not None:
             s.control = self.ticker.stats.summary()
         s.perception = {"step": percentile_summary(self._perception_s),
+                        "step_cpu": percentile_summary(self._perception_cpu_s),
                         "drops": self.session.drops.as_dict(),
                         "invalid_actions": self.session.invalid_actions}
         s.latency = {"frame_to_command": percentile_summary(self._latency_s)}
