@@ -162,6 +162,8 @@ class Keys:
     memory_voxels: str = field(init=False)
     # recording only (not on the bus): received samples that did not decode, as std_msgs/String
     rejected_input: str = field(init=False)
+    # recording only: a session step that dropped its frame (std_msgs/String JSON), for replay
+    step_dropped: str = field(init=False)
     # queries
     scan_start: str = field(init=False)
     scan_stop: str = field(init=False)
@@ -185,7 +187,7 @@ class Keys:
             policy_step=f"{ns}/runtime/policy_step", safety_event=f"{ns}/runtime/safety_event",
             cloud=f"{ns}/runtime/cloud", tf="tf", tf_static="tf_static", contact=f"{ns}/twin/contact",
             tooth_coverage=f"{ns}/twin/coverage", memory_voxels=f"{ns}/runtime/memory_voxels",
-            rejected_input=f"{ns}/runtime/rejected_input",
+            rejected_input=f"{ns}/runtime/rejected_input", step_dropped=f"{ns}/runtime/step_dropped",
             scan_start=f"{ns}/runtime/scan/start", scan_stop=f"{ns}/runtime/scan/stop",
             status_query=f"{ns}/runtime/status", reset=f"{ns}/runtime/reset",
             arm_recover=f"{ns}/arm/recover", alive_prefix=f"{ns}/alive",

@@ -20,6 +20,9 @@ recorded with ``[registration] enabled``, and the clearance shield, are rebuilt 
   asked with that time, then :meth:`ScanSession.step` runs on the recorded depth frame the step
   names (its header stamp) with the newest camera info received by then;
 * the supervisor's action and target checks are repeated to recompute ``action_rejected``;
+* at each recorded ``step_dropped`` note (a live session step that dropped its frame — the pose
+  corrector refused it, or its stamp could not be bracketed — but still advanced the session,
+  the corrector's state) the step is rerun on that frame too and must drop it for the same reason;
 * at each recorded ``memory_voxels`` message (the memory's occupied and frontier voxels, published
   right after the step it names) the replayed memory's voxels after that step are compared with
   it: the grid and both voxel sets must be equal (so the memory — registration's corrected
@@ -92,6 +95,7 @@ class ReplayReport:
     steps_recorded: int = 0
     steps_replayed: int = 0
     memory_checked: int = 0        # recorded memory_voxels messages compared with the replayed memory
+    drops_replayed: int = 0        # recorded dropped steps rerun (and dropped again)
     max_abs_error: float = 0.0
     differences: list[Difference] = field(default_factory=list)
 
@@ -102,6 +106,7 @@ class ReplayReport:
     def as_dict(self) -> dict[str, Any]:
         return {"path": self.path, "scans": self.scans, "steps_recorded": self.steps_recorded,
                 "steps_replayed": self.steps_replayed, "memory_checked": self.memory_checked,
+                "drops_replayed": self.drops_replayed,
                 "max_abs_error": self.max_abs_error,
                 "differences": [dict(step=d.step, field=d.field, recorded=_jsonable(d.recorded),
                                      replayed=_jsonable(d.replayed)) for d in self.differences]}
@@ -206,7 +211,7 @@ def replay(path: str | Path, policy: str | Path | None = None, atol: float = 1e-
     early: deque[Any] = deque(maxlen=JOINT_RING_CAPACITY)
     suffixes = {"start": "/runtime/scan/start", "joint": "/arm/joint_states", "depth": "/scanner/depth",
                 "info": "/scanner/camera_info", "step": "/runtime/policy_step",
-                "voxels": "/runtime/memory_voxels"}
+                "voxels": "/runtime/memory_voxels", "dropped": "/runtime/step_dropped"}
     prefix = None if namespace is None else Keys.topic(Keys(namespace).namespace)
 
     def kind_of(topic: str) -> str | None:
@@ -244,6 +249,8 @@ def replay(path: str | Path, policy: str | Path | None = None, atol: float = 1e-
             _replay_step(scan, m, frames, info, cmp, report)
         elif kind == "voxels" and scan is not None:
             _compare_memory(scan, m.msg, cmp, report)
+        elif kind == "dropped" and scan is not None:
+            _replay_dropped(scan, m, frames, info, cmp, report)
     if report.scans == 0:
         raise ReplayError(f"{path}: no scan-start record ({suffixes['start']}); was it recorded by "
                           "oralscan-runtime?")
@@ -315,6 +322,37 @@ def _replay_step(scan: _Scan | None, m: Any, frames: dict, info: Any, cmp: _Comp
     cmp.equal(index, "action_rejected", bool(msg.action_rejected), rejected)
 
 
+def _replay_dropped(scan: _Scan, m: Any, frames: dict, info: Any, cmp: _Comparer, report: ReplayReport) -> None:
+    """Rerun a live session step that dropped its frame (a ``step_dropped`` note): it must drop
+    it again, for the same reason. ``Difference.step`` is the number of decisions before it."""
+    where = report.steps_recorded
+    try:
+        note = json.loads(m.msg.data)
+        stamp, reason = int(note["frame_stamp_ns"]), str(note["reason"])
+    except (json.JSONDecodeError, KeyError, TypeError, ValueError):
+        report.differences.append(Difference(where, "dropped step", "a readable note", m.msg.data[:200]))
+        return
+    got = frames.get(stamp)
+    if got is None or info is None:
+        report.differences.append(Difference(where, "depth frame", stamp, "not in the recording"))
+        return
+    session = scan.session
+    before = session.drops.as_dict()
+    try:
+        _, depth = protocol.depth_array(got[1])
+        record = session.step(DepthFrame(stamp, depth, protocol.camera_info_arrays(info)[1]), scan.history)
+    except (DepthError, ProtocolError, ValueError, RuntimeError) as exc:
+        report.differences.append(Difference(where, "dropped step", reason, f"{type(exc).__name__}: {exc}"))
+        return
+    if record is not None:
+        report.differences.append(Difference(where, "dropped step", reason, f"taken (step {record.step})"))
+        return
+    after = session.drops.as_dict()
+    replayed = next((k for k, n in after.items() if n > before.get(k, 0)), "unknown")
+    report.drops_replayed += 1
+    cmp.equal(where, "drop reason", reason, replayed)
+
+
 def _compare_memory(scan: _Scan, msg: Any, cmp: _Comparer, report: ReplayReport) -> None:
     """Compare a recorded ``memory_voxels`` message with the replayed memory after the step it
     names (skipped when that step was not the last one replayed: its difference is listed)."""
@@ -359,7 +397,8 @@ def main(argv: list[str] | None = None) -> int:
         print(json.dumps(report.as_dict(), indent=2))
     else:
         print(f"{report.path}: {report.scans} scan(s), {report.steps_recorded} recorded decisions, "
-              f"{report.steps_replayed} replayed, {report.memory_checked} memory snapshots compared, "
+              f"{report.steps_replayed} replayed, {report.drops_replayed} dropped steps rerun, "
+              f"{report.memory_checked} memory snapshots compared, "
               f"max deviation {report.max_abs_error:.3g}")
         for d in report.differences[:50]:
             print(f"  DIFFERENCE {d}")

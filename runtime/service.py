@@ -1063,10 +1063,12 @@ class RuntimeService:
         self._worker_log_ns = now                     # before the step: the recorder holds back
         self._worker_busy_since = time.monotonic_ns()
         t0, c0 = time.perf_counter(), time.thread_time()
+        drops_before = self.session.drops.as_dict()
         record = self.session.step(DepthFrame(stamp, depth, K), self.history)
         self._perception_s.append(time.perf_counter() - t0)
         self._perception_cpu_s.append(time.thread_time() - c0)
         if record is None:
+            self._record_dropped_step(stamp, drops_before, now)
             return
         self.gate.mark(now)
         T_base_target = self.T_base_world @ record.T_target
@@ -1089,6 +1091,17 @@ class RuntimeService:
         self._publish_voxels(record, now)
         if record.termination is not None:
             self._loop.call_soon_threadsafe(self._on_terminated, record.termination)
+
+    def _record_dropped_step(self, frame_stamp_ns: int, drops_before: dict[str, int], now: int) -> None:
+        """Worker: record (recording only, ``step_dropped``: std_msgs/String JSON
+        ``{"frame_stamp_ns", "reason"}``, logged at the decision time ``now``) a session step that
+        dropped its frame. It still advanced the session (the pose corrector's state), so
+        ``oralscan-replay`` must rerun it too to reproduce the decisions after it."""
+        after = self.session.drops.as_dict()
+        reason = next((k for k, n in after.items() if n > drops_before.get(k, 0)), "unknown")
+        note = json.dumps({"frame_stamp_ns": int(frame_stamp_ns), "reason": reason})
+        self._record_ring.put(("raw", self.keys.step_dropped, protocol.STRING,
+                               protocol.encode(protocol.STRING, protocol.make(protocol.STRING, data=note)), now))
 
     def _on_terminated(self, termination: str) -> None:
         if self.supervisor.scan.state is ScanState.SCANNING:

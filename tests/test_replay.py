@@ -1,6 +1,8 @@
 """``oralscan-replay``: a recorded twin scan reruns with zero differences; tampering is reported.
 
-The recording is the integration scan of ``test_service_twin.py`` (run once per test process).
+The recording is the integration scan of ``test_service_twin.py`` (run once per test process);
+the slow tests (``--runslow``) record one more with ``[registration] enabled``: its replay rebuilds
+the pose corrector and reproduces the decisions and the memory voxels.
 Tolerance: actions are recorded as float32 and compared within 1e-6 + 1e-5·|value|; the replay
 of an untampered file reproduces every decision exactly (max deviation ~1e-15, float64 rounding).
 """
@@ -39,8 +41,6 @@ def _rewrite(src: Path, dst: Path, topic: str, index: int, change) -> None:
 def test_replay_of_recorded_scan_has_no_differences():
     scan = twin_scan()
     assert scan.returncode == 0, scan.output
-    start = next(read_messages(scan.mcap, ["/oralscan/runtime/scan/start"]))
-    assert json.loads(start.msg.data)["config"]["registration"]["enabled"] is True  # corrector on
     report = replay(scan.mcap)
     assert report.scans == 1
     assert report.steps_recorded >= 1
@@ -50,11 +50,39 @@ def test_replay_of_recorded_scan_has_no_differences():
     assert report.max_abs_error < 1e-9
 
 
+def _scan_start_params(mcap: Path) -> dict:
+    return json.loads(next(read_messages(mcap, ["/oralscan/runtime/scan/start"])).msg.data)
+
+
+def test_replay_builds_the_recorded_corrector():
+    """Replay builds its session with the service's function (build_scan_session): a recorded
+    ``[registration] enabled`` gives it the pose corrector, as the live worker had."""
+    params = _scan_start_params(twin_scan().mcap)
+    assert replay_mod._Scan(params, None, None).session.corrector is None
+    params["config"]["registration"]["enabled"] = True
+    assert replay_mod._Scan(params, None, None).session.corrector is not None
+
+
+@pytest.mark.slow
+def test_replay_of_a_scan_recorded_with_registration_has_no_differences():
+    """A twin scan recorded with ``[registration] enabled`` (its own run, ~25 s on an idle host:
+    slow) replays with no difference in the decisions or the memory voxels."""
+    scan = twin_scan(registration=True)
+    assert scan.returncode == 0, scan.output
+    assert _scan_start_params(scan.mcap)["config"]["registration"]["enabled"] is True
+    report = replay(scan.mcap)
+    assert report.steps_recorded >= 1 and report.steps_replayed == report.steps_recorded
+    assert report.memory_checked >= 1
+    assert report.differences == []
+    assert report.max_abs_error < 1e-9
+
+
+@pytest.mark.slow
 def test_replay_without_the_recorded_corrector_differs(tmp_path):
     """The same recording replayed with the corrector switched off in its scan-start record
     (what the replay did before it built its session as the service does) does not reproduce
     the memory: so the faithful replay above really reran the corrector."""
-    scan = twin_scan()
+    scan = twin_scan(registration=True)
     stripped = tmp_path / "no-corrector.mcap"
 
     def change(msg):

@@ -1,7 +1,7 @@
 """Integration: ``oralscan-runtime --robot twin --once`` against the twin over real Zenoh loopback.
 
-One scan (``--horizon 10``, the shipped twin.toml with ``[registration] enabled``) is run per test
-session (:func:`twin_scan`, shared with ``test_replay.py``). The test's own Zenoh session listens on a free loopback port that the
+One scan (``--horizon 10``) is run per test session (:func:`twin_scan`, shared with
+``test_replay.py``; its slow tests also run one with ``[registration] enabled``). The test's own Zenoh session listens on a free loopback port that the
 runtime connects to, and records every ``joint_command`` the runtime sends.
 
 Staleness thresholds: the shipped twin.toml's ``joint_state_hold_s = 0.2`` /
@@ -57,13 +57,13 @@ class TwinScan:
         return self.run_dir / "scan.mcap"
 
 
-@functools.lru_cache(maxsize=1)
-def twin_scan() -> TwinScan:
-    """Run the scan once per test process (``test_replay.py`` reuses it)."""
+@functools.lru_cache(maxsize=2)
+def twin_scan(registration: bool = False) -> TwinScan:
+    """Run the scan once per test process (``test_replay.py`` reuses it); ``registration``: with
+    the pose corrector on (``[registration] enabled`` appended to the shipped twin.toml)."""
     root = Path(tempfile.mkdtemp(prefix="oralscan-twin-scan-"))
     cfg = root / "twin.toml"
-    # with the pose corrector on: test_replay.py shows such a recording replays faithfully
-    cfg.write_text((CONFIG_DIR / "twin.toml").read_text() + REGISTRATION_ON)
+    cfg.write_text((CONFIG_DIR / "twin.toml").read_text() + (REGISTRATION_ON if registration else ""))
     port = free_port()
     keys = Keys()
     commands: list[tuple[int, np.ndarray, np.ndarray]] = []
