@@ -7,7 +7,8 @@ A :class:`RuntimeService` on a real Zenoh session (its own loopback port, scouti
 drivers' liveliness tokens come from a second session) runs ``_tick`` back to back, with no
 timer, no perception worker and no recorder thread beside it, so nothing else takes the GIL:
 what is measured is the tick's own work. Its inputs are real encoded messages handed over by
-the service's own Zenoh-callback sinks (untimed: they run on Zenoh's threads live) (2–3 joint states per tick, as at 250 Hz, a depth frame every 5
+the service's own Zenoh-callback sinks (untimed: they run on Zenoh's threads live; the tick
+decodes what it reads) (2–3 joint states per tick, as at 250 Hz, a depth frame every 5
 ticks), the arm tracks perfectly (the measured state is the last command), and while scanning a
 new TCP target arrives every 5 ticks (a 20 Hz policy: a few mm and a few hundredths of a rad from
 the current pose, inside the workspace). The scan starts with ``start_scan`` (approach: a joint
@@ -93,7 +94,7 @@ def main(argv: list[str] | None = None) -> int:
             time.sleep(0.01)
         q, dq = Q0.copy(), np.zeros(7)
         tick = 0
-        # the service's own Zenoh-callback sinks (they decode at receipt: not part of the tick)
+        # the service's own Zenoh-callback sinks (they only hand the raw samples over)
         joint_sink = svc._sink(svc._joint_latest, svc._joint_ring, svc._joint_tick_ring)
         depth_sink = svc._sink(svc._depth_latest)
 

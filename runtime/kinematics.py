@@ -107,7 +107,7 @@ class Kinematics:
     @property
     def data(self) -> pin.Data:
         """The pinocchio work space of the calling thread. One object is shared by threads (the
-        service's control tick, perception worker and telemetry thread); a single Data would let
+        service's control tick and its perception worker); a single Data would let
         one thread's ``forwardKinematics`` land between another's ``forwardKinematics`` and
         ``updateFramePlacement`` (the GIL may switch between the two calls) and give it the
         other's pose."""

@@ -19,11 +19,10 @@ Threads and who owns what:
 * **Recorder thread** — drains one bounded ring of everything to record (every bus message as
   received, and every message the runtime published) into the MCAP file, so no tick ever waits
   on the disk.
-* **Telemetry thread** — publishes ``/tf`` (``recording.tf_every_ticks``) and the status
-  (``recording.status_rate_hz``) from the control loop's latest state, off the tick.
-* **Zenoh callbacks** — decode and validate each input sample once (:class:`_Decoded`) and hand
-  it to latest-value slots and rings; the control tick, the worker and the recorder all read
-  that one result, so the tick does no CDR work.
+* **Zenoh callbacks** — only hand raw samples to latest-value slots and rings. (Decoding them
+  there once, for the tick, the worker and the recorder, was tried for issue 20: it cut the
+  tick's CPU time but not its wall time — the callbacks then hold the GIL while the tick waits
+  for it — and twin scans on the loaded host lost joint states more often; so it was not kept.)
 
 Clocks — two, each for one job:
 
@@ -112,36 +111,6 @@ _COMMANDER_SETTLE_NS = 200_000_000
 """An ArmStatus stamped this long after the runtime's first command must name it as commander."""
 _FOREIGN_HOLD_NS = 1_000_000_000
 """A report of another joint_command publisher stays present this long (reset is refused)."""
-
-
-@dataclass(frozen=True, eq=False)
-class _Decoded:
-    """A received sample decoded and validated once, in the Zenoh callback, for every reader
-    (control tick, perception worker, recorder), so no reader decodes it again and the tick
-    does no CDR work.
-
-    rec: the sample as it arrived. msg: the validated message, None if it did not decode.
-    joint: for a ``JointState``, ``(stamp ns, q (7,) rad, dq (7,) rad/s)`` (read-only arrays),
-    None otherwise or if it did not decode.
-    """
-
-    rec: bus.Received
-    msg: Any | None
-    joint: tuple[int, np.ndarray, np.ndarray] | None = None
-
-    @staticmethod
-    def of(rec: bus.Received) -> "_Decoded":
-        """Decode ``rec`` (a malformed sample gives ``msg`` None; it is counted where it is read)."""
-        try:
-            msg = rec.decode()
-            if rec.typename != protocol.JOINT_STATE:
-                return _Decoded(rec, msg)
-            stamp, q, dq = protocol.joint_state_arrays(msg)
-        except ProtocolError:
-            return _Decoded(rec, None)
-        q.setflags(write=False)
-        dq.setflags(write=False)
-        return _Decoded(rec, msg, (stamp, q, dq))
 
 
 class _EventSetter:
@@ -336,16 +305,16 @@ class RuntimeService:
         self._loop: asyncio.AbstractEventLoop | None = None
 
         # hand-over from Zenoh threads
-        self._joint_latest: bus.LatestSlot[_Decoded] = bus.LatestSlot()
-        self._joint_tick_ring: bus.RingBuffer[_Decoded] = bus.RingBuffer(64)  # the tick's view
-        self._joint_ring: bus.RingBuffer[_Decoded] = bus.RingBuffer(JOINT_RING_CAPACITY)
-        self._joint_pending: deque[_Decoded] = deque()  # drained but received after the decision time
-        self._depth_latest: bus.LatestSlot[_Decoded] = bus.LatestSlot()
+        self._joint_latest: bus.LatestSlot[bus.Received] = bus.LatestSlot()
+        self._joint_tick_ring: bus.RingBuffer[bus.Received] = bus.RingBuffer(64)  # the tick's view
+        self._joint_ring: bus.RingBuffer[bus.Received] = bus.RingBuffer(JOINT_RING_CAPACITY)
+        self._joint_pending: deque[bus.Received] = deque()  # drained but received after the decision time
+        self._depth_latest: bus.LatestSlot[bus.Received] = bus.LatestSlot()
         self._depth_arrived = threading.Event()       # set by the depth callback, wakes the worker
-        self._info_latest: bus.LatestSlot[_Decoded] = bus.LatestSlot()
-        self._estop_latest: bus.LatestSlot[_Decoded] = bus.LatestSlot()
-        self._contact_latest: bus.LatestSlot[_Decoded] = bus.LatestSlot()
-        self._arm_latest: bus.LatestSlot[_Decoded] = bus.LatestSlot()
+        self._info_latest: bus.LatestSlot[bus.Received] = bus.LatestSlot()
+        self._estop_latest: bus.LatestSlot[bus.Received] = bus.LatestSlot()
+        self._contact_latest: bus.LatestSlot[bus.Received] = bus.LatestSlot()
+        self._arm_latest: bus.LatestSlot[bus.Received] = bus.LatestSlot()
         self._stranger_latest: bus.LatestSlot[bus.Received] = bus.LatestSlot()  # joint_command not ours
         self._record_ring: bus.RingBuffer[tuple] = bus.RingBuffer(16384)
         # worker → control loop
@@ -371,6 +340,7 @@ class RuntimeService:
         self._retract_goal: np.ndarray | None = None  # (4, 4) T_base_tcp the retract heads for
         self._waypoint_since: int = 0                 # monotonic ns the current waypoint began
         self._ticks = 0
+        self._status_every = max(1, int(round(cfg.control.rate_hz / cfg.recording.status_rate_hz)))
         self._commands_sent = 0
         self._rejected = 0
         # joint states / depth frames refused for a stamp outside safety.staleness.stamp_*_s of
@@ -419,15 +389,12 @@ class RuntimeService:
 
     # ------------------------------------------------------------------ bus setup / teardown
     def _sink(self, *targets):
-        """A Zenoh callback: decode once (:class:`_Decoded`), hand to ``targets``, queue the raw
-        bytes for the recording (``rx_ok``: decoded; ``rx``: the recorder notes why not)."""
         ring = self._record_ring
 
         def put(r: bus.Received) -> None:
-            d = _Decoded.of(r)
             for t in targets:
-                t.put(d)
-            ring.put(("rx" if d.msg is None else "rx_ok", r.key, r.typename, r.payload, r.recv_ns))
+                t.put(r)
+            ring.put(("rx", r.key, r.typename, r.payload, r.recv_ns))  # checked before it is written
         return put
 
     def _open_bus(self) -> None:
@@ -688,50 +655,53 @@ class RuntimeService:
         # Newest joint state that decodes, is stamped near its receipt and moves time forward:
         # a malformed sample never masks the valid ones around it, a re-sent (frozen) state is
         # not fresh news, and one stamped ahead of the clock cannot outrank every later state.
-        # Every sample of the tick (2-3 at 250 Hz) is looked at (decoded at receipt, _Decoded),
-        # so each refused one is counted.
+        # Every sample of the tick (2-3 at 250 Hz) is decoded, so each refused one is counted.
         staleness = self.cfg.safety.staleness
         newest = None
-        for d in reversed(self._joint_tick_ring.drain()):
-            if d.joint is None:
+        for rec in reversed(self._joint_tick_ring.drain()):
+            try:
+                stamp, q, dq = protocol.joint_state_arrays(rec.decode())
+            except ProtocolError:
                 self._rejected += 1
                 continue
-            stamp, q, dq = d.joint
-            if stamp_violation(stamp, d.rec.recv_ns, staleness) is not None:
+            if stamp_violation(stamp, rec.recv_ns, staleness) is not None:
                 self._rejected += 1
                 self._stamps_rejected["joint_states"] += 1
             elif newest is None:
-                newest = stamp, q, dq, d.rec.recv_mono_ns
+                newest = stamp, q, dq, rec.recv_mono_ns
                 # how far the arm's stamps trail the host clock: ~0 for the FR3, and growing for
                 # a twin that runs slower than real time (it stamps in its own time, sim_twin/node.py)
-                self._joint_stamp_lag_max_ns = max(self._joint_stamp_lag_max_ns, d.rec.recv_ns - stamp)
+                self._joint_stamp_lag_max_ns = max(self._joint_stamp_lag_max_ns, rec.recv_ns - stamp)
         if newest is not None and (self._joint_stamp is None or newest[0] > self._joint_stamp):
             self._joint_stamp, self._q_meas, self._dq_meas, self._joint_recv_mono_ns = newest
         got = self._depth_latest.get_newer(self._seen["depth"])
         if got is not None:
-            self._seen["depth"], d = got
-            # only a decodable frame stamped near its receipt counts as fresh depth
-            if d.msg is None:
+            self._seen["depth"], rec = got
+            try:
+                # only a decodable frame stamped near its receipt counts as fresh depth
+                if stamp_violation(protocol.stamp_ns(rec.decode()), rec.recv_ns, staleness) is None:
+                    self._depth_valid_recv_mono_ns = rec.recv_mono_ns
+                else:
+                    self._rejected += 1
+                    self._stamps_rejected["depth"] += 1
+            except ProtocolError:
                 self._rejected += 1
-            elif stamp_violation(protocol.stamp_ns(d.msg), d.rec.recv_ns, staleness) is None:
-                self._depth_valid_recv_mono_ns = d.rec.recv_mono_ns
-            else:
-                self._rejected += 1
-                self._stamps_rejected["depth"] += 1
         got = self._estop_latest.get_newer(self._seen["estop"])
         if got is not None:
-            self._seen["estop"], d = got
-            if d.msg is None:
+            self._seen["estop"], rec = got
+            try:
+                # the newest e-stop message is the input: engaged until a release arrives
+                self._estop = bool(rec.decode().engaged)
+            except ProtocolError:
                 self._rejected += 1
-            else:  # the newest e-stop message is the input: engaged until a release arrives
-                self._estop = bool(d.msg.engaged)
         got = self._contact_latest.get_newer(self._seen["contact"])
         if got is not None:
-            self._seen["contact"], d = got
-            if d.msg is None:
-                self._rejected += 1
-            else:
+            self._seen["contact"], rec = got
+            try:
+                rec.decode()
                 self._contact = True
+            except ProtocolError:
+                self._rejected += 1
         got = self._stranger_latest.get_newer(self._seen["stranger"])
         if got is not None:
             self._seen["stranger"], rec = got
@@ -740,15 +710,16 @@ class RuntimeService:
             self._foreign_until_ns = rec.recv_mono_ns + _FOREIGN_HOLD_NS
         got = self._arm_latest.get_newer(self._seen["arm"])
         if got is not None:
-            self._seen["arm"], d = got
-            if d.msg is None:
+            self._seen["arm"], rec = got
+            try:
+                status = rec.decode()
+                foreign = self._foreign_command(status)
+            except ProtocolError:
                 self._rejected += 1
             else:
-                status = d.msg
-                foreign = self._foreign_command(status)
                 self._contact_force = float(np.linalg.norm(np.asarray(status.o_f_ext_hat_k, dtype=np.float64)[:3]))
                 if foreign is not None:
-                    self._foreign, self._foreign_until_ns = foreign, d.rec.recv_mono_ns + _FOREIGN_HOLD_NS
+                    self._foreign, self._foreign_until_ns = foreign, rec.recv_mono_ns + _FOREIGN_HOLD_NS
 
     def _foreign_command(self, status: Any) -> str | None:
         """What an ``ArmStatus`` says about another ``joint_command`` publisher: the driver
@@ -872,6 +843,10 @@ class RuntimeService:
                 self._termination = "fault"
                 self.summary.termination = "fault"
                 self.summary.steps = self.session.steps
+        if self._ticks % self.cfg.recording.tf_every_ticks == 0:
+            self._record_tf(now)
+        if self._ticks % self._status_every == 0:
+            self._publish("status", self._status_msg(now), now)
 
     def _last_depth_recv_ns(self) -> int | None:
         """Monotonic receipt (ns) of the newest valid depth frame, None if none yet."""
@@ -914,30 +889,10 @@ class RuntimeService:
         self._tf_static_payload = self._tf_static_pub.put(msg)
         self._record_ring.put(("raw", self.keys.tf_static, protocol.TF_MESSAGE, self._tf_static_payload, now))
 
-    def _telemetry(self) -> None:
-        """Telemetry thread: ``/tf`` every ``recording.tf_every_ticks`` control periods and the
-        status at ``recording.status_rate_hz``, from the control loop's latest state (they only
-        read it). Off the tick: building and validating a TFMessage alone costs ~0.4 ms, which
-        the tick paid every fifth period before. A period that comes late is not made up for."""
-        self._background_priority()
-        periods = {"tf": self.cfg.recording.tf_every_ticks * self.dt, "status": 1.0 / self.cfg.recording.status_rate_hz}
-        due = dict.fromkeys(periods, time.monotonic())
-        while not self._worker_stop.wait(max(0.0, min(due.values()) - time.monotonic())):
-            t = time.monotonic()
-            now = time.time_ns()
-            for name, period in periods.items():
-                if t < due[name]:
-                    continue
-                due[name] = max(due[name] + period, t)
-                if name == "tf":
-                    self._record_tf(now)
-                else:
-                    self._publish("status", self._status_msg(now), now)
-
     def _record_tf(self, now: int) -> None:
         """The moving transforms on ``/tf``: base → flange (measured joint angles), base →
         tcp_target (nothing before the first joint state)."""
-        q, T_goal = self._q_meas, self._T_goal   # one read each: the control loop replaces them
+        q, T_goal = self._q_meas, self._T_goal
         if q is None:
             return
         items = [(now, "base", "flange", self.kin.fk(q, "flange"))]
@@ -982,17 +937,14 @@ class RuntimeService:
         pending = self._joint_pending
         pending.extend(self._joint_ring.drain())
         staleness = self.cfg.safety.staleness
-        while pending and pending[0].rec.recv_ns <= until_ns:
-            d = pending.popleft()
-            if d.joint is None:
-                self._rejected += 1
-                continue
-            stamp, q, dq = d.joint
-            if stamp_violation(stamp, d.rec.recv_ns, staleness) is not None:
-                continue  # counted by the control loop; it would poison the stamp order
+        while pending and pending[0].recv_ns <= until_ns:
+            rec = pending.popleft()
             try:
+                stamp, q, dq = protocol.joint_state_arrays(rec.decode())
+                if stamp_violation(stamp, rec.recv_ns, staleness) is not None:
+                    continue  # counted by the control loop; it would poison the stamp order
                 self.history.push(stamp, q, dq)
-            except ValueError:
+            except (ProtocolError, ValueError):
                 self._rejected += 1
 
     def _worker(self) -> None:
@@ -1008,9 +960,9 @@ class RuntimeService:
             got = self._depth_latest.get_newer(self._depth_seen)
             if got is None:
                 continue
-            self._depth_seen, frame = got
+            self._depth_seen, rec = got
             try:
-                self._perceive(frame)
+                self._perceive(rec)
             except Exception as exc:  # noqa: BLE001 — thread boundary: any perception or policy
                 # failure (onnxruntime raises its own types) must latch a fault, never end the thread
                 self._loop.call_soon_threadsafe(self._worker_fault, f"{type(exc).__name__}: {exc}")
@@ -1021,17 +973,13 @@ class RuntimeService:
     def _worker_fault(self, text: str) -> None:
         self._event(self.supervisor.fault("perception", text, time.monotonic_ns()))
 
-    def _perceive(self, frame: _Decoded) -> None:
-        rec = frame.rec
-        _, info = self._info_latest.get()
-        if frame.msg is None or (info is not None and info.msg is None):
-            self._rejected += 1
-            return
-        if info is None:
-            return
+    def _perceive(self, rec: bus.Received) -> None:
         try:
-            stamp, depth = protocol.depth_array(frame.msg)
-            K = protocol.camera_info_arrays(info.msg)[1]
+            stamp, depth = protocol.depth_array(rec.decode())
+            _, info = self._info_latest.get()
+            if info is None:
+                return
+            K = protocol.camera_info_arrays(info.decode())[1]
         except ProtocolError:
             self._rejected += 1
             return
@@ -1182,7 +1130,7 @@ class RuntimeService:
                 last_written = max(last_written, t)
                 if self._recorder is None:
                     continue
-                if kind == "rx":  # a received sample that did not decode: noted, not on its topic
+                if kind == "rx":  # a received sample: only what decodes goes on its topic
                     key, typename, payload = self._checked_input(key, typename, payload)
                 try:
                     self._recorder.record(key, typename, payload, t)
@@ -1244,8 +1192,7 @@ class RuntimeService:
             self.summary.recording = str(self.run_dir / "scan.mcap")
         self._open_bus()
         self._threads = [threading.Thread(target=self._worker, name="perception", daemon=True),
-                         threading.Thread(target=self._record_loop, name="recorder", daemon=True),
-                         threading.Thread(target=self._telemetry, name="telemetry", daemon=True)]
+                         threading.Thread(target=self._record_loop, name="recorder", daemon=True)]
         for t in self._threads:
             t.start()
         self.ticker = Ticker(self._loop, self.dt, self._tick, name="control-ticker",
