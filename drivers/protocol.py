@@ -162,6 +162,8 @@ class Keys:
     memory_voxels: str = field(init=False)
     # recording only (not on the bus): received samples that did not decode, as std_msgs/String
     rejected_input: str = field(init=False)
+    # recording only: a session step that dropped its frame (std_msgs/String JSON), for replay
+    step_dropped: str = field(init=False)
     # queries
     scan_start: str = field(init=False)
     scan_stop: str = field(init=False)
@@ -185,7 +187,7 @@ class Keys:
             policy_step=f"{ns}/runtime/policy_step", safety_event=f"{ns}/runtime/safety_event",
             cloud=f"{ns}/runtime/cloud", tf="tf", tf_static="tf_static", contact=f"{ns}/twin/contact",
             tooth_coverage=f"{ns}/twin/coverage", memory_voxels=f"{ns}/runtime/memory_voxels",
-            rejected_input=f"{ns}/runtime/rejected_input",
+            rejected_input=f"{ns}/runtime/rejected_input", step_dropped=f"{ns}/runtime/step_dropped",
             scan_start=f"{ns}/runtime/scan/start", scan_stop=f"{ns}/runtime/scan/stop",
             status_query=f"{ns}/runtime/status", reset=f"{ns}/runtime/reset",
             arm_recover=f"{ns}/arm/recover", alive_prefix=f"{ns}/alive",
@@ -477,7 +479,7 @@ def _check_finite_tree(root: str, typename: str, msg: Any, path: str) -> None:
             if sub_kind == Nodetype.BASE:
                 if sub_arg[0].startswith("float"):
                     values = np.asarray(value)
-                    if not np.all(np.isfinite(values)):
+                    if not np.isfinite(values).all():
                         _fail(root, f"{where} holds non-finite values {values[~np.isfinite(values)][:3]}")
             elif sub_kind == Nodetype.NAME:
                 for i, item in enumerate(value):
@@ -813,7 +815,7 @@ def camera_info_arrays(msg: Any) -> tuple[int, np.ndarray, int, int]:
 
 def _check_transform(T: Any) -> np.ndarray:
     T = np.asarray(T, dtype=np.float64)
-    if T.shape != (4, 4) or not np.all(np.isfinite(T)):
+    if T.shape != (4, 4) or not np.isfinite(T).all():
         raise ProtocolError(f"transform must be a finite (4, 4) array, got shape {T.shape}")
     R = T[:3, :3]
     if (not np.allclose(T[3], [0, 0, 0, 1], atol=1e-9)

@@ -12,6 +12,7 @@ An instance holds one Pinocchio ``Data`` and is not thread-safe: use one per thr
 
 from __future__ import annotations
 
+import threading
 from pathlib import Path
 from typing import NamedTuple
 
@@ -42,7 +43,7 @@ def _vector(name: str, x, n: int) -> np.ndarray:
     x = np.asarray(x, dtype=float)
     if x.shape != (n,):
         raise ValueError(f"{name} must have shape ({n},), got {x.shape}")
-    if not np.all(np.isfinite(x)):
+    if not np.isfinite(x).all():
         raise ValueError(f"{name} must be finite, got {x}")
     return x
 
@@ -51,7 +52,7 @@ def _transform(name: str, T) -> np.ndarray:
     T = np.asarray(T, dtype=float)
     if T.shape != (4, 4):
         raise ValueError(f"{name} must have shape (4, 4), got {T.shape}")
-    if not np.all(np.isfinite(T)):
+    if not np.isfinite(T).all():
         raise ValueError(f"{name} must be finite")
     R = T[:3, :3]
     if (np.abs(R.T @ R - np.eye(3)).max() > 1e-6 or np.linalg.det(R) < 0
@@ -98,16 +99,43 @@ class Kinematics:
             self._set_child_frame("fr3_flange", ("scanner", "scanner_mount"),
                                   _transform("T_flange_scanner", T_flange_scanner))
         self._set_child_frame("scanner", ("tcp", "tcp_joint"), T_st)
-        self.data = self.model.createData()
+        self._local = threading.local()   # pinocchio Data per thread: see :attr:`data`
+        self._fids: dict[str, int] = {}    # frame name or alias -> pinocchio frame id
         self.q_min = np.array(self.model.lowerPositionLimit, dtype=float)
         self.q_max = np.array(self.model.upperPositionLimit, dtype=float)
 
+    @property
+    def data(self) -> pin.Data:
+        """The pinocchio work space of the calling thread. One object is shared by threads (the
+        service's control tick and its perception worker); a single Data would let
+        one thread's ``forwardKinematics`` land between another's ``forwardKinematics`` and
+        ``updateFramePlacement`` (the GIL may switch between the two calls) and give it the
+        other's pose."""
+        data = getattr(self._local, "data", None)
+        if data is None:
+            data = self._local.data = self.model.createData()
+        return data
+
+    def __getstate__(self) -> dict:
+        """Pickle / copy without the per-thread work spaces (each process makes its own)."""
+        state = self.__dict__.copy()
+        del state["_local"]
+        return state
+
+    def __setstate__(self, state: dict) -> None:
+        self.__dict__.update(state)
+        self._local = threading.local()
+
     # -- frames ------------------------------------------------------------------------
     def _fid(self, frame: str) -> int:
-        name = _ALIASES.get(frame, frame)
+        fid = self._fids.get(frame) if isinstance(frame, str) else None
+        if fid is not None:  # looked up before (the control tick asks for the same few every tick)
+            return fid
+        name = _ALIASES.get(frame, frame) if isinstance(frame, str) else frame
         if not isinstance(name, str) or not self.model.existFrame(name):
             raise ValueError(f"frame must be 'tcp', 'flange', 'scanner' or a URDF link name, got {frame!r}")
-        return self.model.getFrameId(name)
+        fid = self._fids[frame] = self.model.getFrameId(name)
+        return fid
 
     def _urdf_relative(self, parent: str, child: str) -> np.ndarray:
         fp = self.model.frames[self.model.getFrameId(parent)]
@@ -146,8 +174,9 @@ class Kinematics:
         """
         q = _vector("q", q, 7)
         fid = self._fid(frame)
-        pin.forwardKinematics(self.model, self.data, q)
-        return pin.updateFramePlacement(self.model, self.data, fid).homogeneous.copy()
+        data = self.data
+        pin.forwardKinematics(self.model, data, q)
+        return pin.updateFramePlacement(self.model, data, fid).homogeneous.copy()
 
     def jacobian(self, q: np.ndarray, frame: str = "tcp") -> np.ndarray:
         """Frame Jacobian in ``LOCAL_WORLD_ALIGNED``: the frame origin's linear velocity and the
@@ -201,11 +230,12 @@ class Kinematics:
         max_step = _positive("max_step", max_step)
         w = _positive("rotation_weight", rotation_weight)
         fid = self._fid(frame)
-        pin.forwardKinematics(self.model, self.data, q)
-        current = pin.updateFramePlacement(self.model, self.data, fid)
+        data = self.data
+        pin.forwardKinematics(self.model, data, q)
+        current = pin.updateFramePlacement(self.model, data, fid)
         S = np.array([1.0, 1.0, 1.0, w, w, w])
         err = S * pin.log6(current.actInv(pin.SE3(T))).vector
-        J = S[:, None] * pin.computeFrameJacobian(self.model, self.data, q, fid, pin.LOCAL)
+        J = S[:, None] * pin.computeFrameJacobian(self.model, data, q, fid, pin.LOCAL)
         if bounds is None:
             dq = J.T @ np.linalg.solve(J @ J.T + damping * damping * np.eye(6), err)
             biggest = np.abs(dq).max()

@@ -1,6 +1,10 @@
 """The safety supervisor: every rule between the policy and the arm, as pure synchronous code.
 
-Nothing here does I/O or reads a clock; the caller passes stamps (int ns, one monotonic clock).
+Nothing here does I/O or reads a clock; the caller passes stamps (int ns, one monotonic clock:
+``now_ns`` and the receive times of the inputs it judges, never bus header stamps — the service
+uses ``time.monotonic_ns()`` and ``Received.recv_mono_ns``, so a wall-clock step cannot make a
+stale input look fresh). Only :func:`stamp_violation` compares header stamps, with the wall-clock
+receipt time.
 Three entry points:
 
 * :meth:`Supervisor.check_action` — the policy's raw action (6,) must be finite and within
@@ -246,7 +250,8 @@ def stamp_violation(stamp_ns: int, recv_ns: int, cfg: StalenessConfig) -> str | 
 
     Args:
         stamp_ns: the sample's header stamp (int ns, host clock).
-        recv_ns: when it was received (int ns, ``time.time_ns()``).
+        recv_ns: when it was received (int ns, ``time.time_ns()``, the wall clock the sender
+            stamps in; ``Received.recv_ns``).
         cfg: ``stamp_future_s`` / ``stamp_past_s`` bound ``stamp_ns - recv_ns``.
     """
     lead_s = (int(stamp_ns) - int(recv_ns)) * 1e-9
@@ -419,7 +424,8 @@ class ProposedCommand:
 
 @dataclass(frozen=True, eq=False)
 class TickInputs:
-    """Everything one control tick knows (stamps are receive times on the caller's clock, ns).
+    """Everything one control tick knows (stamps are receive times on the caller's monotonic
+    clock, ns; ages are ``now_ns`` minus them).
 
     now_ns: this tick's time. joint_state_stamp_ns / depth_stamp_ns: when the latest joint
     state / depth frame arrived, None if never. q_meas, dq_meas: (7,) latest measured state.
@@ -529,7 +535,7 @@ def envelope_violations(cmd: tuple[np.ndarray, np.ndarray, np.ndarray],
         jerk-bounded motion can differ from it).
     """
     q, dq, ddq, q0, dq0, ddq0 = (np.atleast_2d(np.asarray(a, dtype=np.float64)) for a in (*cmd, *prev))
-    if not all(np.all(np.isfinite(a)) for a in (q, dq, ddq, q0, dq0, ddq0)):
+    if not all(np.isfinite(a).all() for a in (q, dq, ddq, q0, dq0, ddq0)):  # .all(): the hot path
         return [(Rule.COMMAND_INVALID, "command is not finite")]
     vt, at = cfg.velocity_tolerance, cfg.acceleration_tolerance
     lower, upper = velocity_limits(np.clip(q, Q_MIN, Q_MAX))
@@ -581,7 +587,7 @@ class _Stopper:
 
         Returns (q, dq, ddq) each (K, 7), the last sample at rest; None if ruckig refuses.
         """
-        if not (np.any(cmd.dq) or np.any(cmd.ddq)):
+        if not (cmd.dq.any() or cmd.ddq.any()):
             return cmd.q[None].copy(), np.zeros((1, 7)), np.zeros((1, 7))
         self._inp.current_position = cmd.q
         self._inp.current_velocity = cmd.dq
@@ -616,7 +622,7 @@ def _box_violation(p_base: np.ndarray, ws: WorkspaceFrame, cfg: WorkspaceSafetyC
     """Is the TCP position p_base (3,) m outside the box or the d_out ball (plus tolerance)?"""
     rel_world = np.asarray(ws.R_base_world).T @ (p_base - np.asarray(ws.p_base_centre))
     half = np.asarray(cfg.half_extents)
-    if np.any(np.abs(rel_world) > half + tolerance):
+    if (np.abs(rel_world) > half + tolerance).any():
         return (Rule.TARGET_WORKSPACE_BOX,
                 f"TCP offset {np.round(rel_world, 4).tolist()} m from the dental centre is outside "
                 f"the box ±{list(cfg.half_extents)} m")
@@ -899,7 +905,7 @@ class Supervisor:
             elif age > _ns(st.joint_state_hold_s):
                 active[Rule.JOINT_STATE_STALE] = (Reaction.HOLD, f"joint state {age / 1e6:.1f} ms old")
             q, dq = _vec(inputs.q_meas, 7), _vec(inputs.dq_meas, 7)
-            if q is None or dq is None or not (np.all(np.isfinite(q)) and np.all(np.isfinite(dq))):
+            if q is None or dq is None or not (np.isfinite(q).all() and np.isfinite(dq).all()):
                 active[Rule.JOINT_STATE_INVALID] = (
                     Reaction.FAULT, "measured joint state is not 7 finite positions and velocities")
         if self.scan.state is ScanState.SCANNING:
@@ -915,7 +921,7 @@ class Supervisor:
         cfg = self.config
         q, dq, ddq = _vec(p.q, 7), _vec(p.dq, 7), _vec(p.ddq, 7)
         pos, twist = _vec(p.tcp_position, 3), _vec(p.tcp_twist, 6)
-        if any(a is None or not np.all(np.isfinite(a)) for a in (q, dq, ddq, pos, twist)):
+        if any(a is None or not np.isfinite(a).all() for a in (q, dq, ddq, pos, twist)):
             return [(Rule.COMMAND_INVALID, "proposal is not finite arrays of shapes (7,)x3, (3,), (6,)")]
         out = self._joint_violations(JointCommand(q, dq, ddq))
         tc = cfg.tcp
@@ -946,7 +952,7 @@ class Supervisor:
         if self._tcp_position is None:
             return False
         last = _vec(self._tcp_position(self._last.q), 3)
-        if last is None or not np.all(np.isfinite(last)):
+        if last is None or not np.isfinite(last).all():
             return False
         new, old = (_outside(p, self._workspace, self.config.workspace) for p in (pos, last))
         return new[0] <= old[0] and new[1] <= old[1]
@@ -969,8 +975,8 @@ class Supervisor:
         plans = [self._hold.plan(c, self.dt), self._brake.plan(c, self.dt)]
         if any(plan is None for plan in plans):
             return out + [(Rule.COMMAND_STOPPING, "no stop can be planned from this command")]
-        rows = [np.vstack([x[None], plans[0][k], plans[1][k]]) for k, x in enumerate((c.q, c.dq, c.ddq))]
-        prevs = [np.vstack([y[None], x[None], plans[0][k][:-1], x[None], plans[1][k][:-1]])
+        rows = [np.concatenate((x[None], plans[0][k], plans[1][k])) for k, x in enumerate((c.q, c.dq, c.ddq))]
+        prevs = [np.concatenate((y[None], x[None], plans[0][k][:-1], x[None], plans[1][k][:-1]))
                  for k, (x, y) in enumerate(zip((c.q, c.dq, c.ddq), (last.q, last.dq, last.ddq)))]
         if not envelope_violations(rows, prevs, self.dt, cfg):  # the common case: one check for all
             return out

@@ -1,7 +1,7 @@
 """Integration: ``oralscan-runtime --robot twin --once`` against the twin over real Zenoh loopback.
 
 One scan (``--horizon 10``) is run per test session (:func:`twin_scan`, shared with
-``test_replay.py``). The test's own Zenoh session listens on a free loopback port that the
+``test_replay.py``; its slow tests also run one with ``[registration] enabled``). The test's own Zenoh session listens on a free loopback port that the
 runtime connects to, and records every ``joint_command`` the runtime sends.
 
 Staleness thresholds: the shipped twin.toml's ``joint_state_hold_s = 0.2`` /
@@ -40,6 +40,7 @@ from oralscan.runtime.trajectory import TrajectoryGenerator
 
 HORIZON = 10
 DT = 0.01
+REGISTRATION_ON = "\n[registration]\nenabled = true            # the integration scan runs the pose corrector\n"
 
 
 @dataclass(frozen=True)
@@ -56,12 +57,13 @@ class TwinScan:
         return self.run_dir / "scan.mcap"
 
 
-@functools.lru_cache(maxsize=1)
-def twin_scan() -> TwinScan:
-    """Run the scan once per test process (``test_replay.py`` reuses it)."""
+@functools.lru_cache(maxsize=2)
+def twin_scan(registration: bool = False) -> TwinScan:
+    """Run the scan once per test process (``test_replay.py`` reuses it); ``registration``: with
+    the pose corrector on (``[registration] enabled`` appended to the shipped twin.toml)."""
     root = Path(tempfile.mkdtemp(prefix="oralscan-twin-scan-"))
     cfg = root / "twin.toml"
-    cfg.write_text((CONFIG_DIR / "twin.toml").read_text())
+    cfg.write_text((CONFIG_DIR / "twin.toml").read_text() + (REGISTRATION_ON if registration else ""))
     port = free_port()
     keys = Keys()
     commands: list[tuple[int, np.ndarray, np.ndarray]] = []
@@ -199,12 +201,14 @@ def test_timing_report_present():
     scan = twin_scan()
     s = json.loads((scan.run_dir / "runtime_summary.json").read_text())
     c = s["control"]
-    for key in ("ticks", "overruns", "late_over_2ms", "lateness", "wake", "duration", "jitter"):
+    for key in ("ticks", "overruns", "late_over_2ms", "lateness", "wake", "duration", "cpu", "jitter"):
         assert key in c
     assert c["ticks"] > 100
     for key in ("p50_ms", "p99_ms", "max_ms"):
-        assert np.isfinite(c["lateness"][key]) and np.isfinite(c["jitter"][key])
-    assert s["perception"]["step"]["n"] == s["steps"]
+        assert np.isfinite(c["lateness"][key]) and np.isfinite(c["jitter"][key]) and np.isfinite(c["cpu"][key])
+    # every session step is timed: the decisions and the frames it dropped (the corrector's too)
+    assert s["perception"]["step"]["n"] == s["steps"] + sum(s["perception"]["drops"].values())
+    assert s["counters"]["joint_stamp_lag_max_s"] >= 0.0   # the twin's stamps trail the host clock
     assert s["latency"]["frame_to_command"]["n"] >= 1
     print(f"\ntiming (this host, load {os.getloadavg()[0]:.1f}): ticks {c['ticks']}, overruns "
           f"{c['overruns']}, late>2ms {c['late_over_2ms']}, lateness p50/p99 {c['lateness']['p50_ms']:.3f}/"
