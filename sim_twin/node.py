@@ -54,13 +54,16 @@ subscribes to ``runtime/estop`` and brakes on its own. ``--realtime-priority N``
 1 kHz driver thread under SCHED_FIFO, so the simulated robot keeps its rate on a busy host.
 ``--parent-pid PID`` (what ``oralscan-runtime --robot twin`` passes) ends the twin when that
 process ends, SIGKILL included (:func:`die_with_parent`): no orphaned twin keeps following a
-commander or joins the next runtime on the same port.
+commander or joins the next runtime on the same port. A SIGTERM or SIGINT starts a clean shutdown
+bounded by :data:`SHUTDOWN_GRACE_S`: past it the twin prints every thread's stack to stderr and
+exits (a shutdown stuck behind a vanished peer must not leave it running).
 """
 
 from __future__ import annotations
 
 import argparse
 import ctypes
+import faulthandler
 import json
 import os
 import signal
@@ -125,6 +128,9 @@ def resolve_jaw(spec: str, arch: str = "lower") -> JawModel:
 _PR_SET_PDEATHSIG = 1  # <linux/prctl.h>
 CONTACT_MUTE_S = 5.0
 """How long ``mute_contacts`` keeps the twin from publishing contacts (s)."""
+SHUTDOWN_GRACE_S = 10.0
+"""How long the twin's clean shutdown may take after SIGTERM / SIGINT before it exits anyway (s);
+below the 15 s the runtime waits before it SIGKILLs its twin child."""
 HEAP_TRIM_PERIOD_S = 10.0
 """How often the twin's main loop hands freed heap memory back to the OS (:func:`trim_heap`)."""
 
@@ -550,8 +556,13 @@ def main(argv: list[str] | None = None) -> int:
     clock = SimClock(world)
     source = TwinDepthSource(arm, scanner, kin, clock, seed=args.seed)
     stop = threading.Event()
-    signal.signal(signal.SIGTERM, lambda *_: stop.set())
-    signal.signal(signal.SIGINT, lambda *_: stop.set())
+
+    def shut_down(*_) -> None:
+        stop.set()
+        faulthandler.dump_traceback_later(SHUTDOWN_GRACE_S, exit=True)
+
+    signal.signal(signal.SIGTERM, shut_down)
+    signal.signal(signal.SIGINT, shut_down)
     with plan.open() as session:
         driver = FR3Driver(session, arm, DriverConfig(realtime_priority=args.realtime_priority),
                            keys=keys, clock=clock.now)
