@@ -88,9 +88,10 @@ def main(argv: list[str] | None = None) -> int:
             guard = ro.arm.guard
             record = guard.check
 
-            def recording(q_from, q_to, dq_to=None, _record=record):
-                steps.append((np.array(q_from), np.array(q_to), None if dq_to is None else np.array(dq_to)))
-                return _record(q_from, q_to, dq_to)
+            def recording(q_from, q_to, dq_to=None, lookahead_s=None, _record=record):
+                steps.append((np.array(q_from), np.array(q_to), None if dq_to is None else np.array(dq_to),
+                              lookahead_s))
+                return _record(q_from, q_to, dq_to, lookahead_s)
             guard.check = recording
             policy = ev.make_policy(args.policy, args.policy, None, ro)
             res = ro.run(policy, args.policy)
@@ -104,15 +105,15 @@ def main(argv: list[str] | None = None) -> int:
     with_fk: list[float] = []
     with_fk_cpu: list[float] = []
     small: list[float] = []
-    for q_from, q_to, dq_to in steps[-2000:]:
+    for q_from, q_to, dq_to, lookahead_s in steps[-2000:]:
         t0, c0 = time.perf_counter(), time.thread_time()
-        record(q_from, q_to, dq_to)
+        record(q_from, q_to, dq_to, lookahead_s)
         with_fk.append(time.perf_counter() - t0)
         with_fk_cpu.append(time.thread_time() - c0)
     # the supervisor's steps are small (TCP <= 0.05 m/s: <= 0.5 mm a tick, 2.5 mm with the
     # 50 ms lookahead): the same poses, each step scaled to 1/10 of the lockstep arm's
     shield = ro.shield
-    for q_from, q_to, dq_to in steps[-2000:]:
+    for q_from, q_to, _, _ in steps[-2000:]:
         T_a = guard.scanner_pose(q_from)
         T_b = guard.scanner_pose(q_from + 0.1 * (q_to - q_from))
         c0 = time.thread_time()

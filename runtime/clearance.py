@@ -136,33 +136,38 @@ class WandGeometry:
 
 def _band_edt_sq(seeds: np.ndarray, b: int) -> np.ndarray:
     """Squared distances (voxels²) from every voxel of a box to the nearest True of ``seeds``
-    (bool, (..., nx, ny, nz): leading axes are independent channels), exact up to ``b``
+    (bool, (c, nx, ny, nz): the leading axis holds independent channels), exact up to ``b``
     voxels; anything farther reads ``(b + 1)²``.
 
     Separable: along x, then y, then z, each pass ``g(i) = min_{|k| <= b} g(i + k) + k²``.
     Exact within the band because a nearest seed within ``b`` voxels is within ``b`` along
-    every axis.
+    every axis. Each pass runs along the array's outermost spatial axis (the array is rotated
+    ``(c, x, y, z) → (c, y, z, x) → (c, z, x, y)`` between passes), so every shifted slice is one
+    long contiguous run per channel rather than many short rows. The values are small integers,
+    computed in the narrowest unsigned type that holds ``cap + b²`` (uint8 up to ``b`` = 10).
+
+    Returns:
+        (c, nx, ny, nz) squared distances, uint8 or uint16.
     """
-    cap = np.float32((b + 1) ** 2)
-    g = np.where(seeds, np.float32(0.0), cap)
-    tmp = np.empty_like(g)
-    for axis in range(g.ndim - 3, g.ndim):
-        n = g.shape[axis]
+    dtype = np.uint8 if (b + 1) ** 2 + b * b <= np.iinfo(np.uint8).max else np.uint16
+    cap = dtype((b + 1) ** 2)
+    g = np.where(seeds, dtype(0), cap)
+    for rotation in range(3):
+        if rotation:
+            g = np.ascontiguousarray(g.transpose(0, 2, 3, 1))
+        n = g.shape[1]
         out = g.copy()
+        tmp = np.empty_like(g)
         for k in range(1, min(b, n - 1) + 1):
-            kk = np.float32(k * k)
-            hi = [slice(None)] * g.ndim
-            lo = [slice(None)] * g.ndim
-            hi[axis], lo[axis] = slice(k, None), slice(None, n - k)
-            hi, lo = tuple(hi), tuple(lo)
-            t = tmp[lo]
-            np.add(g[lo], kk, out=t)
-            np.minimum(out[hi], t, out=out[hi])
-            np.add(g[hi], kk, out=t)
-            np.minimum(out[lo], t, out=out[lo])
+            kk = dtype(k * k)
+            t = tmp[:, :n - k]
+            np.add(g[:, :n - k], kk, out=t)
+            np.minimum(out[:, k:], t, out=out[:, k:])
+            np.add(g[:, k:], kk, out=t)
+            np.minimum(out[:, :n - k], t, out=out[:, :n - k])
         g = out
-    np.minimum(g, cap, out=g)
-    return g
+    g = g.transpose(0, 2, 3, 1)            # (c, z, x, y) → (c, x, y, z)
+    return np.minimum(g, cap)
 
 
 def _dilate6(mask: np.ndarray, steps: int) -> np.ndarray:
@@ -208,6 +213,7 @@ class ClearanceField:
         self._i0_max = np.asarray(self.shape, dtype=np.intp) - 2
         nx, ny, nz = self.shape
         self._strides = np.array([ny * nz, nz, 1], dtype=np.intp)
+        self._half_diagonal = np.float32(0.5 * math.sqrt(3.0) * self.voxel)
         self._corner_offsets = np.array([dx * ny * nz + dy * nz + dz for dx in (0, 1) for dy in (0, 1)
                                          for dz in (0, 1)], dtype=np.intp)
         self.reset()
@@ -259,36 +265,42 @@ class ClearanceField:
         self.refreshes += 1
         occ = states == _OCCUPIED
         new_occ = occ & ~self._occupied
-        k = self.cfg.unknown_band
-        box = self._box(new_occ, k)
-        if box is None:
+        core = self._box(new_occ)
+        if core is None:
             return 0
         self._occupied = occ
-        grown = np.zeros((2, *self.shape), dtype=bool)
-        grown[0][box] = new_occ[box]
+        k, b = self.cfg.unknown_band, self.cfg.band_voxels
+        box = self._grow(core, k)               # where new obstacles of either channel can lie
+        sub = self._grow(core, k + b)           # where distances can change
+        rel = tuple(slice(bx.start - sb.start, bx.stop - sb.start) for bx, sb in zip(box, sub))
+        seeds = np.zeros((2, *(sb.stop - sb.start for sb in sub)), dtype=bool)
+        seeds[0][rel] = new_occ[box]
         if k:
-            grown[1][box] = _dilate6(occ[box], k) & (states[box] == _UNKNOWN) & ~self._obstacles[1][box]
-        counts = [int(np.count_nonzero(grown[0][box])), int(np.count_nonzero(grown[1][box]))]
-        self._obstacles[:, box[0], box[1], box[2]] |= grown[:, box[0], box[1], box[2]]
-        b = self.cfg.band_voxels
-        sub = self._box(grown[0] | grown[1], b)
-        sq = self._sq[:, sub[0], sub[1], sub[2]]
-        np.minimum(sq, _band_edt_sq(grown[:, sub[0], sub[1], sub[2]], b), out=sq)
+            seeds[1][rel] = _dilate6(occ[box], k) & (states[box] == _UNKNOWN) & ~self._obstacles[1][box]
+        counts = [int(np.count_nonzero(seeds[0])), int(np.count_nonzero(seeds[1]))]
+        self._obstacles[(slice(None), *box)] |= seeds[(slice(None), *rel)]
+        sq = self._sq[(slice(None), *sub)]
+        np.minimum(sq, _band_edt_sq(seeds, b), out=sq)
         # distances only ever decrease during a scan: a reader on another thread that sees part
         # of this write sees each voxel before or after it
         self._dist[sub] = np.moveaxis(np.sqrt(sq), 0, -1) * np.float32(self.voxel)
         self.n_obstacles = [self.n_obstacles[0] + counts[0], self.n_obstacles[1] + counts[1]]
         return counts[0] + counts[1]
 
-    def _box(self, mask: np.ndarray, grow: int) -> tuple[slice, slice, slice] | None:
-        """The bounding box of ``mask`` (3-D bool) grown by ``grow`` voxels, clipped to the grid."""
-        spans = []
-        for axis in range(3):
-            hit = np.flatnonzero(mask.any(axis=tuple(a for a in range(3) if a != axis)))
-            if len(hit) == 0:
-                return None
-            spans.append(slice(max(0, int(hit[0]) - grow), min(self.shape[axis], int(hit[-1]) + grow + 1)))
-        return tuple(spans)
+    def _box(self, mask: np.ndarray) -> tuple[slice, slice, slice] | None:
+        """The bounding box of ``mask`` (3-D bool, the grid's shape), None when it is empty."""
+        idx = np.flatnonzero(mask)
+        if len(idx) == 0:
+            return None
+        _, ny, nz = self.shape
+        yz = idx % (ny * nz)
+        y, z = yz // nz, yz % nz
+        return (slice(int(idx[0]) // (ny * nz), int(idx[-1]) // (ny * nz) + 1),
+                slice(int(y.min()), int(y.max()) + 1), slice(int(z.min()), int(z.max()) + 1))
+
+    def _grow(self, box: tuple[slice, slice, slice], by: int) -> tuple[slice, slice, slice]:
+        """``box`` grown by ``by`` voxels on every side, clipped to the grid."""
+        return tuple(slice(max(0, sl.start - by), min(n, sl.stop + by)) for sl, n in zip(box, self.shape))
 
     def lookup(self, points: np.ndarray) -> np.ndarray:
         """Distances (m) of both channels at ``points`` (N, 3) world m: (N, 2), lower bounds for
@@ -299,17 +311,31 @@ class ClearanceField:
         capped at :attr:`cap`; off the grid the bound may exceed it.
         """
         u = (np.asarray(points, dtype=np.float64) - self.origin) * (1.0 / self.voxel)
-        uc = np.clip(u, 0.0, self._hi)
+        uc = np.minimum(np.maximum(u, 0.0), self._hi)
         off = u - uc
         e2 = np.einsum("ij,ij->i", off, off)[:, None] * (self.voxel * self.voxel)
         i0 = np.minimum(uc.astype(np.intp), self._i0_max)               # corner (0, 0, 0) of the cell
-        w = uc - i0                                                      # (N, 3) in [0, 1]
-        wx = np.stack([1.0 - w[:, 0], w[:, 0]], axis=1)
-        wy = np.stack([1.0 - w[:, 1], w[:, 1]], axis=1)
-        wz = np.stack([1.0 - w[:, 2], w[:, 2]], axis=1)
-        W = (wx[:, :, None, None] * wy[:, None, :, None] * wz[:, None, None, :]).reshape(-1, 8)
+        w1 = uc - i0                                                     # (N, 3) in [0, 1]
+        w = np.stack([1.0 - w1, w1], axis=2)                             # (N, 3, 2): axis, corner side
+        W = (w[:, 0, :, None, None] * w[:, 1, None, :, None] * w[:, 2, None, None, :]).reshape(-1, 8)
         corners = (i0 @ self._strides)[:, None] + self._corner_offsets   # (N, 8) flat indices
         f = np.einsum("nk,nkc->nc", W, self._dist.reshape(-1, 2)[corners])
+        return np.sqrt(e2 + f * f)
+
+    def lookup_nearest(self, points: np.ndarray) -> np.ndarray:
+        """Lower bounds (m) of both channels' distances at ``points`` (N, 3) world m: (N, 2).
+
+        The value at the nearest voxel centre less the most a point can lie from it
+        (``√3/2`` voxel; the field is 1-Lipschitz), with the same off-grid bound as
+        :meth:`lookup`. Looser than :meth:`lookup` by up to 1.73 mm for 2 mm voxels, and a third
+        of its operations: the shield's first, coarse pass.
+        """
+        u = (np.asarray(points, dtype=np.float64) - self.origin) * (1.0 / self.voxel)
+        uc = np.minimum(np.maximum(u, 0.0), self._hi)
+        off = u - uc
+        e2 = np.einsum("ij,ij->i", off, off)[:, None] * (self.voxel * self.voxel)
+        f = self._dist.reshape(-1, 2)[np.rint(uc).astype(np.intp) @ self._strides] - self._half_diagonal
+        np.maximum(f, 0.0, out=f)
         return np.sqrt(e2 + f * f)
 
 
@@ -409,10 +435,11 @@ class ClearanceShield:
         c = self._pose_clearance(self.field.lookup(self._axis(T_world_scanner)))
         return float(c[0]), float(c[1])
 
-    def _motion(self, pts_h: np.ndarray, gap2: np.ndarray, T_from: np.ndarray, T_to: np.ndarray):
+    def _motion(self, pts_h: np.ndarray, gap2: np.ndarray, T_from: np.ndarray, T_to: np.ndarray,
+                lookup: Callable[[np.ndarray], np.ndarray]):
         """Bounds for check points ``pts_h`` (N, 4) with axis gaps² ``gap2`` (N-1, 1) moving from
-        ``T_from`` to ``T_to``: (c_from (2,), c_to (2,), c along the motion (2,), d_from (N, 2),
-        d_to (N, 2)), m."""
+        ``T_from`` to ``T_to``, from the field's ``lookup`` (exact or nearest-centre bound):
+        (c_from (2,), c_to (2,), c along the motion (2,), d_from (N, 2), d_to (N, 2)), m."""
         A = pts_h @ np.asarray(T_from, dtype=np.float64)[:3].T
         B = pts_h @ np.asarray(T_to, dtype=np.float64)[:3].T
         n = len(A)
@@ -423,7 +450,7 @@ class ClearanceShield:
             P = np.vstack([A, B])
         else:
             P = (A + np.linspace(0.0, 1.0, cuts + 1)[:, None, None] * step).reshape(-1, 3)
-        d = self.field.lookup(P).reshape(cuts + 1, n, 2)
+        d = lookup(P).reshape(cuts + 1, n, 2)
         seg = np.minimum(d[:, :-1], d[:, 1:]) ** 2 - gap2               # (cuts+1, N-1, 2) along the axis
         piece = np.minimum(d[:-1], d[1:]) ** 2 - ((length / (2.0 * cuts)) ** 2)[:, None]   # along the paths
         r = self.wand.radius
@@ -440,17 +467,20 @@ class ClearanceShield:
         a pose); a piece of length ``s`` between field values ``d_1, d_2`` is bounded by
         ``sqrt(min(d_1, d_2)² − s²/4)``. Coarse to fine: every fourth check point first (the
         same bound over their wider gaps is looser, never wrong); only a motion that this does
-        not clear is checked at every point.
+        not clear is checked at every point. The coarse pass reads the field at the nearest voxel
+        centres less half a voxel diagonal (:meth:`ClearanceField.lookup_nearest`), the fine pass
+        interpolates (:meth:`ClearanceField.lookup`).
 
         Returns the verdict (module docstring); a held motion counts one activation.
         """
         if not any(self.field.n_obstacles):          # nothing seen yet (a scan's approach)
             cap = self.field.cap - self.wand.radius
             return ShieldVerdict(True, cap, cap, cap, limit=self.cfg.clearance)
-        c_from, c_to, c, _, _ = self._motion(self._coarse_h, self._coarse_gap2, T_from, T_to)
+        c_from, c_to, c, _, _ = self._motion(self._coarse_h, self._coarse_gap2, T_from, T_to,
+                                             self.field.lookup_nearest)
         if (c - self._need).min() >= 0.0:
             return ShieldVerdict(True, float(c[0]), float(c_from[0]), float(c_to[0]), limit=self.cfg.clearance)
-        c_from, c_to, c, da, db = self._motion(self._points_h, self._gap2, T_from, T_to)
+        c_from, c_to, c, da, db = self._motion(self._points_h, self._gap2, T_from, T_to, self.field.lookup)
         margin = c - self._need
         if margin.min() >= 0.0:
             return ShieldVerdict(True, float(c[0]), float(c_from[0]), float(c_to[0]), limit=self.cfg.clearance)

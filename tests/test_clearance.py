@@ -33,10 +33,11 @@ def _brute(mask: np.ndarray, field: ClearanceField) -> np.ndarray:
     return np.minimum(d, field.cfg.band_voxels).reshape(field.shape) * field.voxel
 
 
-def test_incremental_field_equals_brute_force_over_both_channels():
+@pytest.mark.parametrize("band_voxels", [9, 12])      # uint8 and uint16 squared distances
+def test_incremental_field_equals_brute_force_over_both_channels(band_voxels):
     rng = np.random.default_rng(3)
     small = replace(WS, grid_shape=(30, 30, 20))
-    field = ClearanceField(small, ClearanceConfig(unknown_band=1))
+    field = ClearanceField(small, ClearanceConfig(unknown_band=1, band_voxels=band_voxels))
     states = np.full(small.grid_shape, UNKNOWN, dtype=np.uint8)
     for _ in range(3):                       # three refreshes, as three frames
         x, y = rng.integers(2, 20, size=2)
@@ -64,6 +65,27 @@ def test_lookup_interpolates_between_centres_and_bounds_points_off_the_grid():
     # beside the grid (x beyond its last centre by 0.05 m): the bound sqrt(e² + f²), below the truth
     q = np.array([[field.origin[0] + (WS.grid_shape[0] - 1) * field.voxel + 0.05, WS.centre[1], z_plane + 0.004]])
     assert field.lookup(q)[0, 0] == pytest.approx(np.hypot(0.05, 0.004), abs=1e-6)
+
+
+def test_nearest_lookup_is_a_lower_bound_within_a_voxel_diagonal():
+    rng = np.random.default_rng(5)
+    field = ClearanceField(WS, ClearanceConfig(unknown_band=0))
+    states = np.full(WS.grid_shape, UNKNOWN, dtype=np.uint8)
+    mask = rng.random(WS.grid_shape) < 2e-4
+    states[mask] = OCCUPIED
+    field.refresh(states)
+    centres = field.origin + np.argwhere(mask) * field.voxel
+    lo, hi = field.origin - 0.01, field.origin + (np.asarray(WS.grid_shape) - 1) * field.voxel + 0.01
+    p = rng.uniform(lo, hi, size=(4000, 3))                        # on the grid and beside it
+    truth = np.sqrt(((p[:, None, :] - centres[None]) ** 2).sum(-1)).min(axis=1)
+    near, exact = field.lookup_nearest(p)[:, 0], field.lookup(p)[:, 0]
+    assert (near <= truth + 1e-6).all()                          # never more than the truth (off the grid too)
+    on_grid = ((p >= field.origin) & (p <= hi - 0.01)).all(axis=1)
+    inside = on_grid & (truth < 0.8 * field.cap)                   # on the grid, below the ceiling
+    assert inside.sum() > 100 and (near[on_grid] <= field.cap + 1e-6).all()
+    # looser than the truth by at most a voxel diagonal (half to the centre, half back)
+    assert (near[inside] >= truth[inside] - np.sqrt(3.0) * field.voxel - 1e-6).all()
+    assert (near[inside] <= exact[inside] + 1e-6).mean() > 0.99
 
 
 def _down(p: np.ndarray) -> np.ndarray:
