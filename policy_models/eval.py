@@ -60,7 +60,7 @@ from oralscan.runtime.session import SessionConfig
 from oralscan.sim_twin.coverage import CoverageConfig
 from oralscan.sim_twin.jaws import HELD_OUT_SEEDS, TRAIN_SEEDS, JawModel, ReferenceSurfaces, jaws_from_spec
 from oralscan.sim_twin.metrics import EpisodeMetrics, episode_metrics
-from oralscan.sim_twin.rollout import EpisodeResult, LockstepRollout, RolloutConfig
+from oralscan.sim_twin.rollout import MUJOCO_ACCEL_FRACTION, EpisodeResult, LockstepRollout, RolloutConfig
 from oralscan.drivers.cli_common import finish_parser
 
 __all__ = ["PAPER_MAIN", "PAPER_TERMINATION", "PRIVILEGED", "JawRef", "EvalSettings", "EpisodeError", "parse_policy",
@@ -129,12 +129,15 @@ class EvalSettings:
         """The rollout settings of episode ``episode`` for a policy of ``kind`` (see
         :func:`parse_policy`): the ceiling (``view-cover``) runs with every motion limit lifted
         (:func:`~oralscan.policy_models.baselines.unlimited_rollout_config`), every other
-        policy, the planned teacher included, under the plain settings."""
+        policy, the planned teacher included, under the plain settings. With ``mujoco`` the
+        arm's lines ramp (``arm.accel_fraction`` = :data:`MUJOCO_ACCEL_FRACTION`)."""
         cfg = RolloutConfig(session=SessionConfig(horizon=self.horizon),
                             coverage=CoverageConfig(tau_cov=self.tau_cov, gate="none"),
                             mujoco=self.mujoco, seed=self.seed + episode,
                             reference_spacing=self.reference_spacing,
                             shield=ClearanceConfig(enabled=self.shield))
+        if self.mujoco:             # the MuJoCo PD cannot follow a line that starts at full rate
+            cfg = replace(cfg, arm=replace(cfg.arm, accel_fraction=MUJOCO_ACCEL_FRACTION))
         if kind == "view-cover":
             from oralscan.policy_models.baselines import unlimited_rollout_config
             cfg = unlimited_rollout_config(cfg)

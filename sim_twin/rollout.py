@@ -38,7 +38,11 @@ as far as IK gets: to IK's last iterate if that is closer to the target than the
 (position over 0.01 m plus rotation over 0.04 rad), otherwise it stays. An unreachable target is
 never "reached", so the gate opens after ``max_wait`` as on the robot. ``mujoco = true`` tracks the
 same joint-space line with the MuJoCo world's joint PD (1 kHz physics, gravity compensated) and
-records robot–jaw contacts; it is several times slower.
+records robot–jaw contacts; it is several times slower. A line that jumps to its full rate is more
+than that PD can follow within the FR3's torques (on held-out jaw gen10004_lower it lagged its
+setpoints by up to 20 mrad, and the wand touched a tooth 1.9 mm deep while its setpoint stood
+5.2 mm clear), so with MuJoCo the line should ramp (``arm.accel_fraction``; ``oralscan-eval
+--mujoco`` sets :data:`MUJOCO_ACCEL_FRACTION`): the shield then checks setpoints the arm follows.
 
 The clearance shield (:mod:`oralscan.runtime.clearance`, ``shield``; on by default) checks each
 tick's step along the line before the arm takes it: the wand from the last setpoint to the next
@@ -100,6 +104,9 @@ limits at its setpoint and ``VELOCITY_LOOKAHEAD_S`` ahead of it (near a joint li
 below ``speed_fraction`` × DQ_MAX; the MuJoCo arm's PD lags and overshoots the setpoint's speed)."""
 VELOCITY_LOOKAHEAD_S = 0.05
 """s, how far ahead along the line those limits are also looked up."""
+MUJOCO_ACCEL_FRACTION = 0.5
+"""``arm.accel_fraction`` of a MuJoCo evaluation (``oralscan-eval --mujoco``): the joints ramp at
+half the FR3 acceleration limits, which the world's PD tracks within 4 mrad (20 mrad without)."""
 
 
 class RolloutError(RuntimeError):
@@ -117,6 +124,11 @@ class ArmConfig:
     velocity_curve: bool = param(
         False, doc="slow the line to VELOCITY_HEADROOM of libfranka's position-dependent velocity limits "
                    "near joint limits (off: the evaluation's historical arm, which can exceed them there)")
+    accel_fraction: float = param(
+        0.0, lo=0.0, hi=1.0,
+        doc="0: the line starts and ends at full rate (the kinematic evaluation's historical arm); > 0: "
+            "it ramps up and down (rest to rest, trapezoidal along the line) with no joint above this "
+            "fraction of the FR3 acceleration limits (the MuJoCo arm's PD cannot track a velocity step)")
 
 
 def _coverage_none() -> CoverageConfig:
@@ -209,6 +221,7 @@ class KinematicArm:
         self._goal = self._q.copy()
         self._elapsed = 0.0
         self._duration = 0.0
+        self._ramp = (0.0, 0.0, 0.0)    # (s̈ 1/s², peak ṡ 1/s, ramp time s) of the line's path parameter
         self.ik_failures = 0
         self._q_cmd = self._q.copy()
         self._held = False
@@ -241,9 +254,46 @@ class KinematicArm:
         self._from = self._q_cmd.copy()
         self._goal = goal
         self._elapsed = 0.0
-        self._duration = float(np.max(np.abs(self._goal - self._from) / self._rate))
+        self._plan_line()
         self._held = False
         return bool(res.ok)
+
+    def _plan_line(self) -> None:
+        """Time the line from ``_from`` to ``_goal``: its path parameter s (0 → 1) runs at the
+        peak rate that keeps every joint within ``speed_fraction`` of its velocity limit and,
+        with ``accel_fraction`` > 0, ramps up and down at the rate that keeps every joint within
+        that fraction of its acceleration limit (a triangle when the line is too short to reach
+        the peak)."""
+        delta = np.abs(self._goal - self._from)
+        duration = float(np.max(delta / self._rate))
+        self._duration, self._ramp = duration, (0.0, 1.0 / duration if duration > 0.0 else 0.0, 0.0)
+        if duration <= 0.0 or self.cfg.accel_fraction <= 0.0:
+            return
+        moving = delta > 1e-12
+        if not moving.any():
+            return
+        sdd = float(np.min(self.cfg.accel_fraction * fr3.DDQ_MAX[moving] / delta[moving]))
+        peak = 1.0 / duration
+        t_ramp = peak / sdd
+        if peak * t_ramp >= 1.0:                     # never reaches the peak: a triangle
+            t_ramp = math.sqrt(1.0 / sdd)
+            peak = sdd * t_ramp
+            self._duration = 2.0 * t_ramp
+        else:
+            self._duration = t_ramp + 1.0 / peak
+        self._ramp = (sdd, peak, t_ramp)
+
+    def _path(self, tau: float) -> tuple[float, float]:
+        """(s, ṡ 1/s) of the line's path parameter ``tau`` s into it (before its end)."""
+        sdd, peak, t_ramp = self._ramp
+        if t_ramp <= 0.0:
+            return tau * peak, peak
+        if tau < t_ramp:
+            return 0.5 * sdd * tau * tau, sdd * tau
+        left = self._duration - tau
+        if left < t_ramp:
+            return 1.0 - 0.5 * sdd * left * left, sdd * left
+        return 0.5 * sdd * t_ramp * t_ramp + peak * (tau - t_ramp), peak
 
     def _slowdown(self, rate: np.ndarray) -> float:
         """The fraction (0..1] of the line's joint rate (7,) rad/s that stays within
@@ -260,14 +310,15 @@ class KinematicArm:
     def _setpoint(self, dt: float) -> tuple[np.ndarray, np.ndarray]:
         """Advance the joint-space line by ``dt`` s: (q (7,), dq (7,)) setpoint; the last setpoint
         at rest when the shield holds the step."""
-        rate = (self._goal - self._from) / self._duration if self._duration > 0.0 else np.zeros(7)
+        line = self._goal - self._from
+        rate = line * self._ramp[1]                  # the joint rates at the line's peak
         slow = self._slowdown(rate) if self.cfg.velocity_curve else 1.0
         elapsed = self._elapsed + dt * slow
         if elapsed >= self._duration:
             q, dq = self._goal.copy(), np.zeros(7)
         else:
-            w = elapsed / self._duration
-            q, dq = self._from + w * (self._goal - self._from), rate * slow
+            w, w_dot = self._path(elapsed)
+            q, dq = self._from + w * line, line * (w_dot * slow)
         if self.guard is not None and np.any(q != self._q_cmd):
             # the setpoint never passes the line's goal: extrapolate no further than that
             rate_now = np.abs(dq) > 1e-12

@@ -170,3 +170,59 @@ def test_mujoco_arm_tracks_the_same_targets(jaw, kin):
     moved = np.linalg.norm(recs[-1].T_world_tcp[:3, 3] - recs[0].T_world_tcp[:3, 3])
     assert 0.01 < moved < 0.02                                       # ~3 steps of 5 mm, PD-tracked
     assert r.c_bar[-1] > r.c_bar[0]
+
+
+def test_a_ramped_line_keeps_every_joint_within_its_acceleration_and_ends_at_the_goal(kin):
+    from oralscan.drivers.fr3 import limits as fr3
+    from oralscan.sim_twin.rollout import KinematicArm
+    q0 = np.array([0.0, -0.785398, 0.0, -2.356194, 0.0, 1.570796, 0.785398])
+    T_goal = kin.fk(q0 + np.array([0.05, -0.03, 0.02, 0.04, -0.05, 0.03, 0.1]), "tcp")
+    dt = 0.001
+    for fraction, long in ((0.5, False), (0.5, True), (0.0, False)):
+        arm = KinematicArm(kin, ArmConfig(accel_fraction=fraction))
+        arm.reset(q0)
+        goal = T_goal
+        if long:                             # long enough to cruise at the peak rate
+            goal = kin.fk(q0 + np.array([0.6, -0.3, 0.2, 0.4, -0.5, 0.3, 0.8]), "tcp")
+        assert arm.command(goal)
+        dqs = []
+        for _ in range(5000):
+            arm.advance(dt)
+            dqs.append(arm.dq)
+            if not np.any(arm.dq) and len(dqs) > 1:
+                break
+        dqs = np.array([np.zeros(7), *dqs])
+        acc = np.abs(np.diff(dqs, axis=0)) / dt                  # (ticks, 7) rad/s²
+        np.testing.assert_allclose(kin.fk(arm.q, "tcp")[:3, 3], goal[:3, 3], atol=2e-4)
+        assert (np.abs(dqs) <= 0.5 * fr3.DQ_MAX + 1e-9).all()      # speed_fraction 0.5
+        if fraction:
+            assert (acc <= fraction * fr3.DDQ_MAX * (1 + 1e-6) + 1e-6).all(), acc.max(axis=0)
+            if long:
+                assert np.isclose(np.abs(dqs).max(axis=0) / (0.5 * fr3.DQ_MAX), 1.0).any()   # it cruised
+        else:
+            assert acc.max() > 100.0                                 # the historical line: a velocity step
+
+
+def test_the_mujoco_evaluation_ramps_its_lines_and_tracks_them_closely(jaw, kin):
+    from dataclasses import replace
+    from oralscan.policy_models.eval import EvalSettings
+    from oralscan.sim_twin.rollout import MUJOCO_ACCEL_FRACTION, MujocoArm
+    s = EvalSettings(horizon=6, tau_cov=0.0003, jaws="held-out", arch="lower", episodes=1, seed=0, mujoco=True,
+                     reference_spacing=0.0005)
+    cfg = s.rollout_config(0)
+    assert cfg.arm.accel_fraction == MUJOCO_ACCEL_FRACTION
+    assert replace(s, mujoco=False).rollout_config(0).arm.accel_fraction == 0.0
+    lag = {}
+    for fraction in (0.0, MUJOCO_ACCEL_FRACTION):
+        ro = LockstepRollout(jaw, replace(cfg, arm=replace(cfg.arm, accel_fraction=fraction)), kinematics=kin)
+        arm, errs = ro.arm, []
+        step = arm.advance
+
+        def advance(dt, _step=step, _arm=arm):
+            _step(dt)
+            errs.append(np.abs(_arm.world.q - _arm._q_cmd).max())
+        arm.advance = advance
+        assert isinstance(arm, MujocoArm)
+        ro.run(Constant([1.0, -1.0, 0.0, 1.0, 1.0, -1.0]))
+        lag[fraction] = max(errs)
+    assert lag[MUJOCO_ACCEL_FRACTION] < 0.5 * lag[0.0], lag
