@@ -166,8 +166,7 @@ def _band_edt_sq(seeds: np.ndarray, b: int) -> np.ndarray:
             np.add(g[:, k:], kk, out=t)
             np.minimum(out[:, :n - k], t, out=out[:, :n - k])
         g = out
-    g = g.transpose(0, 2, 3, 1)            # (c, z, x, y) → (c, x, y, z)
-    return np.minimum(g, cap)
+    return g.transpose(0, 2, 3, 1)         # (c, z, x, y) → (c, x, y, z); a pass only lowers values: <= cap
 
 
 def _dilate6(mask: np.ndarray, steps: int) -> np.ndarray:

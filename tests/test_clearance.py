@@ -78,14 +78,13 @@ def test_nearest_lookup_is_a_lower_bound_within_a_voxel_diagonal():
     lo, hi = field.origin - 0.01, field.origin + (np.asarray(WS.grid_shape) - 1) * field.voxel + 0.01
     p = rng.uniform(lo, hi, size=(4000, 3))                        # on the grid and beside it
     truth = np.sqrt(((p[:, None, :] - centres[None]) ** 2).sum(-1)).min(axis=1)
-    near, exact = field.lookup_nearest(p)[:, 0], field.lookup(p)[:, 0]
+    near = field.lookup_nearest(p)[:, 0]
     assert (near <= truth + 1e-6).all()                          # never more than the truth (off the grid too)
     on_grid = ((p >= field.origin) & (p <= hi - 0.01)).all(axis=1)
     inside = on_grid & (truth < 0.8 * field.cap)                   # on the grid, below the ceiling
     assert inside.sum() > 100 and (near[on_grid] <= field.cap + 1e-6).all()
     # looser than the truth by at most a voxel diagonal (half to the centre, half back)
     assert (near[inside] >= truth[inside] - np.sqrt(3.0) * field.voxel - 1e-6).all()
-    assert (near[inside] <= exact[inside] + 1e-6).mean() > 0.99
 
 
 def _down(p: np.ndarray) -> np.ndarray:

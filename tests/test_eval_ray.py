@@ -65,6 +65,15 @@ def _group_gone(pgid: int, within_s: float = 30.0) -> bool:
     return False
 
 
+def _kill_group(proc: subprocess.Popen) -> None:
+    """SIGKILL whatever is left of ``proc``'s process group and reap ``proc``."""
+    try:
+        os.killpg(proc.pid, signal.SIGKILL)
+    except ProcessLookupError:
+        pass
+    proc.wait(timeout=10)
+
+
 def _run_driver(out: Path, argv: list[str]) -> tuple[int, str, bool]:
     """(exit status, stderr, whether its process group was gone soon after) of the driver."""
     err_path = out.parent / f"{out.name}.err"
@@ -75,11 +84,7 @@ def _run_driver(out: Path, argv: list[str]) -> tuple[int, str, bool]:
         rc = proc.wait(timeout=TIMEOUT_S)
         gone = _group_gone(proc.pid)
     finally:
-        try:
-            os.killpg(proc.pid, signal.SIGKILL)
-        except ProcessLookupError:
-            pass
-        proc.wait(timeout=10)
+        _kill_group(proc)
     return rc, err_path.read_text(), gone
 
 
@@ -138,11 +143,7 @@ def test_sigterm_during_a_ray_run_ends_it_and_leaves_no_ray_process(tmp_path):
         rc = proc.wait(timeout=120)
         gone = _group_gone(proc.pid)
     finally:
-        try:
-            os.killpg(proc.pid, signal.SIGKILL)
-        except ProcessLookupError:
-            pass
-        proc.wait(timeout=10)
+        _kill_group(proc)
     assert rc != 0
     assert gone, "a Ray process outlived the terminated oralscan-eval"
     assert not (tmp_path / "out" / "report.json").exists()
@@ -158,10 +159,6 @@ def test_the_runtime_service_never_imports_ray(tmp_path):
     try:
         rc = proc.wait(timeout=120)
     finally:
-        try:
-            os.killpg(proc.pid, signal.SIGKILL)
-        except ProcessLookupError:
-            pass
-        proc.wait(timeout=10)
+        _kill_group(proc)
     assert rc == 0
     assert json.loads(out.read_text()) == []

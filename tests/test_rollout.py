@@ -176,14 +176,13 @@ def test_a_ramped_line_keeps_every_joint_within_its_acceleration_and_ends_at_the
     from oralscan.drivers.fr3 import limits as fr3
     from oralscan.sim_twin.rollout import KinematicArm
     q0 = np.array([0.0, -0.785398, 0.0, -2.356194, 0.0, 1.570796, 0.785398])
-    T_goal = kin.fk(q0 + np.array([0.05, -0.03, 0.02, 0.04, -0.05, 0.03, 0.1]), "tcp")
+    short = np.array([0.05, -0.03, 0.02, 0.04, -0.05, 0.03, 0.1])
+    long = np.array([0.6, -0.3, 0.2, 0.4, -0.5, 0.3, 0.8])     # long enough to cruise at the peak rate
     dt = 0.001
-    for fraction, long in ((0.5, False), (0.5, True), (0.0, False)):
+    for fraction, dq_goal in ((0.5, short), (0.5, long), (0.0, short)):
         arm = KinematicArm(kin, ArmConfig(accel_fraction=fraction))
         arm.reset(q0)
-        goal = T_goal
-        if long:                             # long enough to cruise at the peak rate
-            goal = kin.fk(q0 + np.array([0.6, -0.3, 0.2, 0.4, -0.5, 0.3, 0.8]), "tcp")
+        goal = kin.fk(q0 + dq_goal, "tcp")
         assert arm.command(goal)
         dqs = []
         for _ in range(5000):
@@ -197,7 +196,7 @@ def test_a_ramped_line_keeps_every_joint_within_its_acceleration_and_ends_at_the
         assert (np.abs(dqs) <= 0.5 * fr3.DQ_MAX + 1e-9).all()      # speed_fraction 0.5
         if fraction:
             assert (acc <= fraction * fr3.DDQ_MAX * (1 + 1e-6) + 1e-6).all(), acc.max(axis=0)
-            if long:
+            if dq_goal is long:
                 assert np.isclose(np.abs(dqs).max(axis=0) / (0.5 * fr3.DQ_MAX), 1.0).any()   # it cruised
         else:
             assert acc.max() > 100.0                                 # the historical line: a velocity step
