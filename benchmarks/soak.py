@@ -16,11 +16,13 @@ retracts; those are counted (``contact_releases``), and one twin process lives t
 Only if the fault still stays for ``STUCK_S`` is the twin restarted at its ready pose (counted;
 the twin's RSS slope then spans its processes, see :func:`_verdict`).
 
-Every ``--every`` seconds it prints one line: scans finished, faults (by rule), RSS and CPU of
+Every ``--every`` seconds it prints one line: scans finished, faults (by rule), RSS (at the report
+and the window's floor) and CPU of
 the runtime and the twin, the jitter of the runtime's ``joint_command`` stream as it arrives on the
 bus (inter-arrival time minus the 10 ms period: median, p99, max), and the runtime's own counters
 from its status (control overruns, rejected messages, dropped depth frames). At the end: the RSS
-slope over the run after warm-up (MB per hour; "no growth" when |slope| × 30 min < 5 MB; a
+slopes over the run after warm-up (MB per hour) of the RSS at each report and of its floor (the
+lowest RSS in the report's window); "no growth" when the floor slope is at most 5 MB/h (a
 restarted twin's processes share one slope, see :func:`_verdict`) and the
 runtime's final ``runtime_summary.json`` control timing.
 
@@ -34,6 +36,7 @@ from __future__ import annotations
 import argparse
 import collections
 import json
+import math
 import os
 import re
 import signal
@@ -54,7 +57,7 @@ from oralscan.sim_twin.node import inject_key
 STATES = {0: "idle", 1: "approach", 2: "scanning", 3: "done", 4: "fault", 5: "retract"}
 NS = "oralscan"
 PERIOD_S = 0.01
-GROWTH_LIMIT_MB = 5.0   # per 30 min
+GROWTH_LIMIT_MB_PER_H = 5.0   # the soak goal (issue 21): RSS floor slope after warm-up
 UNSTICK_S = 10.0        # s in FAULT with every reset refused before the twin mutes its contacts
 STUCK_S = 60.0          # s in FAULT with every reset refused before the twin is restarted
 PROCESS_WARMUP_S = 120.0  # s of a restarted twin's samples left out of its RSS slope
@@ -230,8 +233,9 @@ def main() -> int:
     last_cpu, last_t = dict(cpu0), time.monotonic()
     phase, t_phase, t_reset, t_fault = "start", time.monotonic(), 0.0, None
     print(f"soak: {args.minutes} min, runs in {runs}, logs in {work}")
-    print(" t_s      state scans faults  rt_RSS_MB twin_RSS_MB rt_CPU% twin_CPU%  jit_p50 jit_p99 jit_max_ms  "
-          "overruns rejected depth_dropped")
+    print(" t_s      state scans faults  rt_RSS_MB twin_RSS_MB rt_floor twin_floor rt_CPU% twin_CPU%  jit_p50 jit_p99 "
+          "jit_max_ms  overruns rejected depth_dropped")
+    floor = {"runtime": math.inf, "twin": math.inf}   # MB, lowest RSS seen since the last report
     try:
         while time.monotonic() < t_end and runtime.poll() is None:
             state = obs.state()
@@ -264,6 +268,7 @@ def main() -> int:
                     break
                 twin_restarts += 1
                 last_cpu["twin"] = 0.0  # a new process: its CPU time counts from zero
+                floor["twin"] = math.inf
                 t_fault = time.monotonic()
             if state == "fault" and time.monotonic() - t_reset > 2.0:
                 time.sleep(1.0)                   # let the brake finish, then acknowledge
@@ -274,10 +279,14 @@ def main() -> int:
             elif state == "idle" and phase in ("busy", "recovering"):
                 scans += 1
                 phase = "start"
+            for name, proc in (("runtime", runtime), ("twin", twin)):
+                floor[name] = min(floor[name], _proc_sample(proc.pid)[0])
             now = time.monotonic()
             if now >= next_report:
                 next_report += args.every
                 rss = {"runtime": _proc_sample(runtime.pid)[0], "twin": _proc_sample(twin.pid)[0]}
+                low = {k: min(v, rss[k]) for k, v in floor.items()}
+                floor = {"runtime": math.inf, "twin": math.inf}
                 cpu = {"runtime": _proc_sample(runtime.pid)[1], "twin": _proc_sample(twin.pid)[1]}
                 pct = {k: 100.0 * (cpu[k] - last_cpu[k]) / (now - last_t) for k in cpu}
                 last_cpu, last_t = cpu, now
@@ -287,13 +296,13 @@ def main() -> int:
                     faults = dict(obs.faults)
                 s = {"t_s": now - t_start, "state": state, "scans": scans, "resets": resets,
                      "twin_restarts": twin_restarts, "contact_releases": contact_releases, "faults": faults,
-                     "rss_mb": rss, "cpu_pct": pct, "jitter_ms": {"p50": j[0], "p99": j[1], "max": j[2]},
+                     "rss_mb": rss, "rss_floor_mb": low, "cpu_pct": pct, "jitter_ms": {"p50": j[0], "p99": j[1], "max": j[2]},
                      "overruns": int(st.control_overruns) if st else None,
                      "messages_rejected": int(st.messages_rejected) if st else None,
                      "depth_frames_dropped": int(st.depth_frames_dropped) if st else None}
                 samples.append(s)
                 print(f"{s['t_s']:5.0f} {str(state):>9} {scans:5d} {sum(faults.values()):6d}  {rss['runtime']:9.1f} "
-                      f"{rss['twin']:11.1f} {pct['runtime']:7.1f} {pct['twin']:9.1f}  {j[0]:7.2f} {j[1]:7.2f} "
+                      f"{rss['twin']:11.1f} {low['runtime']:8.1f} {low['twin']:10.1f} {pct['runtime']:7.1f} {pct['twin']:9.1f}  {j[0]:7.2f} {j[1]:7.2f} "
                       f"{j[2]:10.2f}  {s['overruns']} {s['messages_rejected']} {s['depth_frames_dropped']}",
                       flush=True)
             time.sleep(0.2)
@@ -314,8 +323,9 @@ def main() -> int:
           f"twin restarts {twin_restarts}, "
           f"faults by rule {samples[-1]['faults'] if samples else {}}")
     for name, v in verdict.items():
-        print(f"{name}: RSS {v['first_mb']:.1f} → {v['last_mb']:.1f} MB, slope {v['slope_mb_per_h']:+.1f} MB/h "
-              f"over {v['processes']} process(es) → {v['growth']}")
+        print(f"{name}: RSS {v['first_mb']:.1f} → {v['last_mb']:.1f} MB, slope {v['slope_mb_per_h']:+.1f} MB/h, "
+              f"floor slope {v['floor_slope_mb_per_h']:+.1f} MB/h over {v['processes']} process(es) → {v['growth']} "
+              f"(goal: floor ≤ {GROWTH_LIMIT_MB_PER_H:g} MB/h)")
     if control:
         lat = control.get("lateness", {})
         print(f"runtime control: {control.get('ticks')} ticks, overruns {control.get('overruns')}, lateness "
@@ -328,13 +338,32 @@ def main() -> int:
     return 0
 
 
+def _slope(groups: list[list[dict]], name: str, key: str) -> float:
+    """MB/h: the one least-squares slope of ``key`` (``rss_mb`` / ``rss_floor_mb``) over the
+    groups (each with its own level: time and RSS centred per group)."""
+    dt, dr = [], []
+    for g in groups:
+        t = np.array([s["t_s"] for s in g]) / 3600.0
+        rss = np.array([s[key][name] for s in g])
+        dt.append(t - t.mean())
+        dr.append(rss - rss.mean())
+    dt, dr = np.concatenate(dt), np.concatenate(dr)
+    return float(dt @ dr / (dt @ dt))
+
+
 def _verdict(samples: list[dict]) -> dict[str, dict]:
-    """RSS slope per process after the first 20 % of the run (warm-up).
+    """RSS slopes per process after the first 20 % of the run (warm-up).
+
+    Two slopes: of the RSS sampled at each report, and of its floor (the lowest RSS of the
+    report's window, read every loop pass, ~5 Hz). A process whose transient working set swings
+    by tens of MB (the twin: depth frames, coverage, the renderer; freed memory handed back by
+    its periodic trim) has a report-time RSS that scatters by that much, while what it *retains*
+    shows in the floor; the verdict ("no growth" when the floor slope ≤ GROWTH_LIMIT_MB_PER_H)
+    is on the floor.
 
     A restarted twin is a new process, which warms up again (MuJoCo, the renderer, the jaw):
-    its slope is the one common slope of every twin process (each with its own level: least
-    squares on time and RSS centred per process), each without its first
-    :data:`PROCESS_WARMUP_S`, over the processes with at least 4 samples left."""
+    its slope is the one common slope of every twin process (each with its own level), each
+    without its first :data:`PROCESS_WARMUP_S`, over the processes with at least 4 samples left."""
     out = {}
     if len(samples) < 4:
         return out
@@ -348,20 +377,14 @@ def _verdict(samples: list[dict]) -> dict[str, dict]:
             for s in samples:
                 starts.setdefault(s["twin_restarts"], s["t_s"])
             groups = {k: [s for s in g if s["t_s"] >= starts[k] + PROCESS_WARMUP_S] for k, g in groups.items()}
-        dt, dr = [], []
-        for g in groups.values():
-            if len(g) >= 4:
-                t = np.array([s["t_s"] for s in g]) / 3600.0
-                rss = np.array([s["rss_mb"][name] for s in g])
-                dt.append(t - t.mean())
-                dr.append(rss - rss.mean())
-        if not dt:
+        used = [g for g in groups.values() if len(g) >= 4]
+        if not used:
             continue
-        dt, dr = np.concatenate(dt), np.concatenate(dr)
-        slope = float(dt @ dr / (dt @ dt))
+        floor = _slope(used, name, "rss_floor_mb")
         out[name] = {"first_mb": float(samples[0]["rss_mb"][name]), "last_mb": float(samples[-1]["rss_mb"][name]),
-                     "slope_mb_per_h": slope, "processes": sum(len(g) >= 4 for g in groups.values()),
-                     "growth": "no growth" if abs(slope) * 0.5 < GROWTH_LIMIT_MB else "GROWS"}
+                     "slope_mb_per_h": _slope(used, name, "rss_mb"), "floor_slope_mb_per_h": floor,
+                     "processes": len(used),
+                     "growth": "no growth" if floor <= GROWTH_LIMIT_MB_PER_H else "GROWS"}
     return out
 
 

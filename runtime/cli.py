@@ -43,6 +43,7 @@ from datetime import datetime, timezone
 from pathlib import Path
 
 from oralscan.drivers import bus
+from oralscan.drivers.allocator import bound_heap
 from oralscan.drivers.config import ConfigError
 from oralscan.drivers.protocol import Keys
 from oralscan.drivers.secure_bus import BusPlan, add_security_arguments, load_security_file, plan_bus
@@ -304,6 +305,7 @@ def _stop_twin(twin: subprocess.Popen, timeout_s: float = 15.0) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
+    bound_heap()
     args = _parser().parse_args(argv)
     try:
         cfg, policy, kin = _load(args)

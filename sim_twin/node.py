@@ -77,6 +77,7 @@ from typing import Callable, Iterator
 import numpy as np
 
 from oralscan.drivers import bus, protocol
+from oralscan.drivers.allocator import trim_heap
 from oralscan.drivers.fr3.driver import FR3Driver
 from oralscan.drivers.fr3.driver_config import DriverConfig
 from oralscan.drivers.config import ConfigError
@@ -96,7 +97,7 @@ from oralscan.sim_twin.world import World
 from oralscan.drivers.cli_common import finish_parser
 
 __all__ = ["SimClock", "TwinArm", "TwinDepthSource", "Evaluator", "resolve_jaw", "inject_key",
-           "die_with_parent", "trim_heap", "main"]
+           "die_with_parent", "main"]
 
 # The runtime's RuntimeStatus states that mean "the scan is over".
 _STATE_DONE, _STATE_FAULT, _STATE_RETRACT, _STATE_SCANNING = 3, 4, 5, 2
@@ -133,23 +134,6 @@ SHUTDOWN_GRACE_S = 10.0
 below the 15 s the runtime waits before it SIGKILLs its twin child."""
 HEAP_TRIM_PERIOD_S = 10.0
 """How often the twin's main loop hands freed heap memory back to the OS (:func:`trim_heap`)."""
-
-
-def trim_heap() -> bool:
-    """Return the free memory at the top and inside glibc's malloc arenas to the OS
-    (``malloc_trim(0)``); False where the C library has no ``malloc_trim`` (not glibc).
-
-    Why: the twin's threads (the 1 kHz arm, the renderer, the evaluator, Zenoh's) allocate and
-    free depth frames, point arrays and payloads of varying sizes in their own arenas; glibc keeps
-    what they free, and the twin's RSS rose in 5–35 MB steps, by ~100–375 MB/h in a soak (while
-    the memory Python code held stayed flat, tracemalloc). One trim gave back 40–55 MB.
-    """
-    libc = ctypes.CDLL(None)
-    trim = getattr(libc, "malloc_trim", None)
-    if trim is None:
-        return False
-    trim(0)
-    return True
 
 
 def die_with_parent(parent_pid: int) -> bool:
