@@ -210,10 +210,24 @@ def _sites(name: str, protocol: str) -> str:
     return f"— (true mount and base) / {scan}"
 
 
-def _removed(raw: float, cor: float, base: float) -> str:
-    """(raw − cor) / (raw − base) in %, or n/a when the uncorrected value is no worse than ``base``."""
+def _removed(raw: float, cor: float, base: float, resolution: float = 1e-7) -> str:
+    """(raw − cor) / (raw − base) in %, or n/a when the uncorrected value is worse than ``base`` by
+    no more than ``resolution`` (nothing measurable left to remove)."""
     deg = raw - base
-    return f"{100 * (raw - cor) / deg:.0f} %" if deg > 1e-7 else "n/a (no degradation)"
+    return f"{100 * (raw - cor) / deg:.0f} %" if deg > resolution else "n/a (no degradation)"
+
+
+def _cd_resolution(by: dict[tuple[str, str, bool], list[dict]], jaw: int | None = None) -> float:
+    """m: the smallest world-CD degradation the calibrate-then-scan rows can judge, the correction's
+    own change of the CD on the calibrated error-free scan (|corrected − perfect|; the issue's
+    reason for judging jitter on trueness). A degradation below it is "no degradation left": the
+    corrected scan is then held to the perfect-pose bar (≤ 2 % against perfect) instead. 1e-7
+    without that row."""
+    pick = (lambda rs: [r for r in rs if jaw is None or r["jaw"] == jaw])
+    cor, perfect = pick(by.get(("calibrated", "perfect", True), [])), pick(by.get(("scan", "perfect", False), []))
+    if not cor or not perfect:
+        return 1e-7
+    return max(1e-7, abs(_mean(cor, "cd") - _mean(perfect, "cd")))
 
 
 def _group(rows: list[dict]) -> dict[tuple[str, str, bool], list[dict]]:
@@ -296,10 +310,14 @@ def goals(rows: list[dict]) -> str:
         deg = raw - base[key]
         what = "world-CD degradation removed" if key == "cd" else "trueness error removed"
         bound = 80.0 if key == "cd" else 40.0
-        if deg <= 1e-7:
+        resolution = _cd_resolution(by) if key == "cd" else 1e-7
+        if deg <= resolution:
+            change = 100 * (cor / base[key] - 1)
+            below = "" if resolution <= 1e-7 else f", below the correction's own {resolution * 1e3:.4g} mm on the error-free scan"
             lines.append(f"| {name}: {what} | n/a: no degradation left ({deg * (1e3 if key == 'cd' else 1e6):+.4g} "
-                         f"{'mm' if key == 'cd' else 'µm'}; corrected {100 * (cor / base[key] - 1):+.2f} % against "
-                         f"perfect) | ≥ {bound:.0f} % | n/a |")
+                         f"{'mm' if key == 'cd' else 'µm'}{below}; corrected {change:+.2f} % against "
+                         f"perfect) | ≥ {bound:.0f} %; else corrected ≤ 2 % against perfect | "
+                         f"{'n/a; within 2 %: yes' if abs(change) <= 2 else 'n/a; within 2 %: no'} |")
             continue
         pct = 100 * (raw - cor) / deg
         unit = 1e3 if key == "cd" else 1e6
@@ -325,7 +343,8 @@ def per_jaw(rows: list[dict]) -> str:
             vals = [f"{100 * (cor[j]['cd'] / perfect[j]['cd'] - 1):+.2f}" for j in jaws]
             lines.append(f"calibrated, no errors + correction (world CD change vs perfect, %): {', '.join(vals)}")
             continue
-        vals = [_removed(raw[j][key], cor[j][key], perfect[j][key]).replace(" %", "") for j in jaws]
+        vals = [_removed(raw[j][key], cor[j][key], perfect[j][key],
+                         _cd_resolution(by, j) if key == "cd" else 1e-7).replace(" %", "") for j in jaws]
         lines.append(f"{name} ({'trueness' if key == 'trueness' else 'world CD'} degradation removed, %): "
                      + ", ".join(vals))
     return "\n".join(lines)

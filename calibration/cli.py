@@ -324,7 +324,8 @@ def _solve(args: argparse.Namespace, cfg: CalibrateConfig, line: _Line) -> int:
         "surface_rms": ref.rms, "per_view_rms": ref.per_view_rms.tolist(),
         "handeye_rotation_rms": rep.hand_eye.rotation_rms,
         "handeye_translation_rms": rep.hand_eye.translation_rms,
-        "from_nominal": dict(zip(("translation", "rotation"), pose_error(rep.X, X_nom)))}
+        "from_nominal": dict(zip(("translation", "rotation"), pose_error(rep.X, X_nom))),
+        "joint_offsets": ref.joint_offsets.tolist(), "joint_offsets_sd": ref.joint_offsets_sd.tolist()}
     truth = _truth(args.truth)
     if truth is not None:
         result["error_vs_truth"] = dict(zip(("translation", "rotation"), pose_error(rep.X, truth)))
@@ -338,6 +339,9 @@ def _solve(args: argparse.Namespace, cfg: CalibrateConfig, line: _Line) -> int:
              f"refined: surface RMS {ref.rms * 1e6:.2f} µm ({ref.iterations} iterations"
              f"{', converged' if ref.converged else ', NOT converged'})",
              f"X differs from the nominal mount by {_pose_text(*pose_error(rep.X, X_nom))}"]
+    if solve_cfg.refine.estimate_joint_offsets:
+        lines.append("joint offsets (measured − true) mrad: " + ", ".join(
+            f"{b * 1e3:+.3f} ± {sd * 1e3:.3f}" for b, sd in zip(ref.joint_offsets, ref.joint_offsets_sd)))
     if truth is not None:
         lines.append(f"error against the true mount: {_pose_text(*pose_error(rep.X, truth))} "
                      f"(AX = XB alone: {_pose_text(*pose_error(rep.hand_eye.X, truth))})")
@@ -353,7 +357,8 @@ def _solve(args: argparse.Namespace, cfg: CalibrateConfig, line: _Line) -> int:
         residuals=CalibrationResiduals(
             surface_rms=ref.rms, per_view_rms=tuple(float(r) for r in ref.per_view_rms),
             rotation_rms=rep.hand_eye.rotation_rms, translation_rms=rep.hand_eye.translation_rms,
-            n_views=len(rep.used_views)))
+            n_views=len(rep.used_views)),
+        joint_offsets=ref.joint_offsets)
     write_calibration(args.out, cal)
     print(f"wrote {args.out} (set [robot].calibration = \"{args.out}\" in the runtime config)")
     return 0
@@ -365,7 +370,7 @@ def _verify(args: argparse.Namespace, cfg: CalibrateConfig, line: _Line) -> int:
     _, phantom = _phantom_for(args, cfg, data)
     X = cal.matrix()
     try:
-        rep = verify_views(data, phantom, cfg.phantom.T_base_phantom, Kinematics(), X, cfg.solve,
+        rep = verify_views(data, phantom, cfg.phantom.T_base_phantom, cal.kinematics(), X, cfg.solve,
                            cfg.verify, _step_printer(line))
     except ValueError as exc:
         line.end()

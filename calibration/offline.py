@@ -5,7 +5,9 @@ by step so that it can report each one: views whose arm was not still are left o
 registered to the phantom from its coarse guess ``inv(T_base_phantom) F_i X_nominal`` → AX = XB
 on the accepted views (the phantom pose re-estimated when the refinement estimates it) → views
 rejected at first are registered again from the solved X → joint ICP refinement of X over all
-accepted views. ``F_i = FK(q_i)`` of the flange (the hand-eye transform plays no part in it).
+accepted views. ``F_i = FK(q_i)`` of the flange (the hand-eye transform plays no part in it);
+with ``[solve.refine] estimate_joint_offsets`` the refinement also fits encoder offsets ``b``
+and uses ``FK(q_i − b)`` (a kinematic calibration: the offsets go into the calibration file).
 
 :func:`verify_views` checks a calibration on fresh views: each view is registered to the phantom
 from ``inv(T_base_phantom) F_i X``; the view's own hand-eye estimate ``X_i = inv(F_i)
@@ -167,7 +169,9 @@ def solve_views(data: CollectedData, phantom: Phantom, T_base_phantom: np.ndarra
         if any(regs[k].accepted for k in retry):
             used, he, P_est = solve_accepted()
     report(SolveStep("refine", 0, 1, f"{len(used)} views"))
-    ref = refine_hand_eye([points[k] for k in used], F[used], he.X, P_est, phantom, config.refine)
+    joints = np.array([data.views[still[k]].q for k in used]).reshape(-1, 7)
+    ref = refine_hand_eye([points[k] for k in used], F[used], he.X, P_est, phantom, config.refine, joints,
+                          lambda q: kinematics.fk(q, "flange"))
     report(SolveStep("refine", 1, 1, f"RMS {ref.rms * 1e6:.2f} µm after {ref.iterations} iterations"))
     for k, r in enumerate(regs):
         if not r.accepted:

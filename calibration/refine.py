@@ -20,8 +20,8 @@ Jacobians of one residual ``r = n · (y - c)`` with ``R_M`` the rotation of
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-from typing import Sequence
+from dataclasses import dataclass, field
+from typing import Callable, Sequence
 
 import numpy as np
 
@@ -32,7 +32,7 @@ from .handeye import (HandEyeConfig, HandEyeResult, estimate_T_base_phantom, inv
 from .views import (Phantom, ViewRegistration, ViewRegistrationConfig, coarse_guesses,
                     register_view)
 
-__all__ = ["RefineConfig", "RefineResult", "refine_hand_eye", "view_residuals",
+__all__ = ["RefineConfig", "RefineResult", "refine_hand_eye", "view_residuals", "OFFSET_JOINTS", "FlangeFK",
            "CalibrationSolution", "solve_and_refine"]
 
 
@@ -58,6 +58,13 @@ class RefineConfig:
                                    doc="stop when every translation update is smaller")
     estimate_phantom_pose: bool = param(False, doc="also refine T_base_phantom (unknown "
                                                    "placement of the phantom in the base frame)")
+    estimate_joint_offsets: bool = param(False, doc="also fit joint-encoder offsets of joints 2-6 "
+                                                    "(kinematic calibration; needs the views' joints)")
+    joint_offset_prior: float = param(0.005, lo=1e-5, hi=0.05, unit="rad",
+                                      doc="prior sd of each offset: keeps an offset the views cannot "
+                                          "separate from X or the phantom pose near 0")
+    joint_offset_step: float = param(1e-6, lo=1e-9, hi=1e-3, unit="rad",
+                                     doc="finite-difference step of the offsets' Jacobian")
 
 
 @dataclass(frozen=True)
@@ -83,6 +90,20 @@ class RefineResult:
     initial_rms: float
     iterations: int
     converged: bool
+    joint_offsets: np.ndarray = field(default_factory=lambda: np.zeros(7))
+    """(7,) rad fitted encoder offsets, measured − true (zeros when not estimated)."""
+    joint_offsets_sd: np.ndarray = field(default_factory=lambda: np.zeros(7))
+    """(7,) rad their posterior sd (0 where not fitted; near the prior where the views cannot tell)."""
+
+
+OFFSET_JOINTS = np.arange(1, 6)
+"""Joints (0-based) whose encoder offset the refinement fits. Joint 1's offset turns every view
+about the base axis, exactly a turn of ``T_base_phantom``; joint 7's turns the scanner about the
+flange axis, exactly a turn of X: neither can be told apart, and calibrating the base and mount
+absorbs them whole."""
+
+FlangeFK = Callable[[np.ndarray], np.ndarray]
+"""Measured joints (7,) rad → ``T_base_flange`` (4, 4) of the nominal model."""
 
 
 def _subsample(points: np.ndarray, n_max: int) -> np.ndarray:
@@ -154,8 +175,15 @@ def view_residuals(points: Sequence[np.ndarray], T_base_flange: Sequence[np.ndar
 
 def refine_hand_eye(points: Sequence[np.ndarray], T_base_flange: Sequence[np.ndarray] | np.ndarray,
                     X0: np.ndarray, T_base_phantom: np.ndarray, phantom: Phantom,
-                    config: RefineConfig = RefineConfig()) -> RefineResult:
-    """Refine ``X = T_flange_scanner`` (and optionally ``T_base_phantom``) over all views.
+                    config: RefineConfig = RefineConfig(), joints: np.ndarray | None = None,
+                    flange_fk: FlangeFK | None = None) -> RefineResult:
+    """Refine ``X = T_flange_scanner`` (and optionally ``T_base_phantom`` and the encoder offsets
+    ``b`` of :data:`OFFSET_JOINTS`) over all views.
+
+    With ``estimate_joint_offsets`` each view's flange pose is ``F_i = FK(q_i − b)`` (``b``
+    measured − true, from 0); the offsets' Jacobian is a forward difference of the residuals,
+    and a Gaussian prior (sd ``joint_offset_prior``, against the current point noise) holds an
+    offset the views cannot determine near 0. Their posterior sd is reported.
 
     Args:
         points: N arrays (P_i, 3) m, each view's points in the scanner frame.
@@ -164,11 +192,21 @@ def refine_hand_eye(points: Sequence[np.ndarray], T_base_flange: Sequence[np.nda
         T_base_phantom: (4, 4) phantom pose in base (starting value if estimated).
         phantom: the reference phantom (mesh in the phantom frame, m).
         config: schedule and stopping rules.
+        joints: (N, 7) rad the views' measured joints, and flange_fk the nominal flange FK;
+            required with ``estimate_joint_offsets``.
 
     Returns:
         RefineResult with the refined transforms and per-view / overall residual RMS.
     """
     F = np.asarray(T_base_flange, dtype=float)
+    fit_b = config.estimate_joint_offsets
+    if fit_b:
+        if joints is None or flange_fk is None:
+            raise ValueError("estimate_joint_offsets needs the views' joints and the flange FK")
+        joints = np.asarray(joints, dtype=float)
+        if joints.shape != (len(F), 7) or not np.all(np.isfinite(joints)):
+            raise ValueError(f"joints must be finite ({len(F)}, 7) rad, got shape {joints.shape}")
+    b = np.zeros(7)
     X = np.asarray(X0, dtype=float).copy()
     P = np.asarray(T_base_phantom, dtype=float).copy()
     for name, T in (("X0", X), ("T_base_phantom", P)):
@@ -177,12 +215,15 @@ def refine_hand_eye(points: Sequence[np.ndarray], T_base_flange: Sequence[np.nda
     if F.ndim != 3 or F.shape[1:] != (4, 4):
         raise ValueError(f"T_base_flange must be (N, 4, 4), got shape {F.shape}")
     p, view_id = _stack(points, F, config.max_points_per_view)
-    n_par = 12 if config.estimate_phantom_pose else 6
+    n_pose = 12 if config.estimate_phantom_pose else 6
+    n_par = n_pose + (len(OFFSET_JOINTS) if fit_b else 0)
     thr = config.max_inlier_distance
     initial_rms = None
     converged = False
     it = 0
     for it in range(1, config.max_iterations + 1):
+        if fit_b:
+            F = np.array([flange_fk(q - b) for q in joints])
         y, R = _to_phantom(p, view_id, F, X, P)
         c, n = phantom.closest(y)
         diff = y - c
@@ -200,19 +241,35 @@ def refine_hand_eye(points: Sequence[np.ndarray], T_base_flange: Sequence[np.nda
         J = np.hstack([np.cross(p[inl], m), m])
         if config.estimate_phantom_pose:
             J = np.hstack([J, np.cross(n[inl], y[inl]), -n[inl]])
+        if fit_b:
+            J = np.hstack([J, _offset_jacobian(p, view_id, joints, b, X, P, flange_fk, y, n,
+                                               config.joint_offset_step)[inl]])
         H = J.T @ J
+        g = J.T @ r
         H[np.diag_indices(n_par)] *= 1.0 + config.damping
-        delta = -np.linalg.solve(H, J.T @ r)
+        if fit_b:   # prior b ~ N(0, sd²) against the point noise rms²
+            w = (rms / config.joint_offset_prior) ** 2
+            H[n_pose:, n_pose:] += w * np.eye(len(OFFSET_JOINTS))
+            g[n_pose:] += w * b[OFFSET_JOINTS]
+        delta = -np.linalg.solve(H, g)
         X = X @ make_pose(so3_exp(delta[:3]), delta[3:6])
         if config.estimate_phantom_pose:
             P = P @ make_pose(so3_exp(delta[6:9]), delta[9:12])
+        if fit_b:
+            b[OFFSET_JOINTS] += delta[n_pose:]
         thr = min(config.max_inlier_distance, max(config.min_inlier_distance,
                                                   config.inlier_sigmas * rms))
-        steps = delta.reshape(-1, 2, 3)
+        steps = delta[:n_pose].reshape(-1, 2, 3)
         if (np.linalg.norm(steps[:, 0], axis=1).max() < config.tol_rotation
-                and np.linalg.norm(steps[:, 1], axis=1).max() < config.tol_translation):
+                and np.linalg.norm(steps[:, 1], axis=1).max() < config.tol_translation
+                and np.abs(delta[n_pose:]).max(initial=0.0) < config.tol_rotation):
             converged = True
             break
+    if fit_b:
+        F = np.array([flange_fk(q - b) for q in joints])
+    b_sd = np.zeros(7)
+    if fit_b:
+        b_sd[OFFSET_JOINTS] = rms * np.sqrt(np.diag(np.linalg.inv(H))[n_pose:])
     y, _ = _to_phantom(p, view_id, F, X, P)
     c, _ = phantom.closest(y)
     d = np.linalg.norm(y - c, axis=1)
@@ -220,7 +277,23 @@ def refine_hand_eye(points: Sequence[np.ndarray], T_base_flange: Sequence[np.nda
     per_rms, frac = _per_view(d, inl, view_id, len(F))
     rms = float(np.sqrt(np.mean(d[inl] ** 2))) if inl.any() else float("inf")
     return RefineResult(X=X, T_base_phantom=P, per_view_rms=per_rms, per_view_inlier_fraction=frac,
-                        rms=rms, initial_rms=float(initial_rms), iterations=it, converged=converged)
+                        rms=rms, initial_rms=float(initial_rms), iterations=it, converged=converged,
+                        joint_offsets=b, joint_offsets_sd=b_sd)
+
+
+def _offset_jacobian(p: np.ndarray, view_id: np.ndarray, joints: np.ndarray, b: np.ndarray, X: np.ndarray,
+                     P: np.ndarray, flange_fk: FlangeFK, y: np.ndarray, n: np.ndarray, h: float) -> np.ndarray:
+    """(K, len(OFFSET_JOINTS)) ∂(n · y)/∂b_j by forward differences: each offset moved by ``h``
+    moves every point of its views through ``FK(q − b − h e_j)`` (``y`` (K, 3) the points at
+    ``b``, ``n`` (K, 3) their closest-point normals)."""
+    cols = []
+    for j in OFFSET_JOINTS:
+        e = np.zeros(7)
+        e[j] = h
+        F = np.array([flange_fk(q - b - e) for q in joints])
+        y_j, _ = _to_phantom(p, view_id, F, X, P)
+        cols.append(np.einsum("ki,ki->k", n, y_j - y) / h)
+    return np.stack(cols, axis=1)
 
 
 @dataclass(frozen=True)

@@ -107,7 +107,7 @@ def _load(args: argparse.Namespace) -> tuple[RuntimeConfig, OnnxPolicy, Kinemati
     policy = OnnxPolicy(policy_path, cfg.policy.onnx)
     if cfg.robot.calibration:
         cal = load_checked_calibration(cfg.robot.calibration, nominal_T_flange_scanner())
-        kin = Kinematics(T_flange_scanner=cal.matrix())
+        kin = cal.kinematics()
     else:
         kin = Kinematics()
     return cfg, policy, kin

@@ -13,6 +13,8 @@ Layout (all lengths in metres, angles in radians; quaternion order ``(w, x, y, z
     translation = [0.001, -0.002, 0.201]   # m
     quaternion_wxyz = [0.5, 0.5, 0.5, 0.5]
 
+    joint_offsets = [0.0, -0.0010, 0.0010, 0.0, 0.0, 0.0, 0.0]   # rad, measured − true (optional)
+
     [residuals]
     surface_rms = 9.2e-6                   # m, joint ICP point-to-surface RMS
     per_view_rms = [9.1e-6, ...]           # m
@@ -42,6 +44,7 @@ from oralscan.drivers.config import ConfigError, from_dict, param, to_dict
 from oralscan.drivers.fr3 import description
 
 from oralscan.drivers.transforms import make_pose, matrix_from_quat_wxyz, pose_error, quat_wxyz_from_matrix
+from oralscan.runtime.kinematics import Kinematics
 
 __all__ = ["CalibrationError", "MountTransform", "CalibrationResiduals", "HandEyeCalibration",
            "NominalBounds", "write_calibration", "load_calibration", "check_against_nominal",
@@ -104,6 +107,9 @@ class HandEyeCalibration:
     method: str = param(doc="how X was obtained, e.g. 'park_martin+refine'")
     T_flange_scanner: MountTransform = param(doc="the hand-eye transform")
     residuals: CalibrationResiduals = param(doc="fit quality of the solve")
+    joint_offsets: tuple[float, float, float, float, float, float, float] = param(
+        (0.0,) * 7, lo=-0.05, hi=0.05, unit="rad",
+        doc="encoder offsets, measured − true, joints 1-7 (a kinematic calibration; zeros: none fitted)")
     format_version: int = param(FORMAT_VERSION, lo=FORMAT_VERSION, hi=FORMAT_VERSION,
                                 doc="file layout version")
 
@@ -120,8 +126,10 @@ class HandEyeCalibration:
 
     @classmethod
     def from_matrix(cls, X: np.ndarray, *, method: str, robot_id: str, scanner_id: str,
-                    residuals: CalibrationResiduals, date: str | None = None) -> "HandEyeCalibration":
-        """Build from ``X = T_flange_scanner`` (4, 4); ``date`` defaults to now (UTC)."""
+                    residuals: CalibrationResiduals, date: str | None = None,
+                    joint_offsets: np.ndarray | None = None) -> "HandEyeCalibration":
+        """Build from ``X = T_flange_scanner`` (4, 4) and the encoder offsets (7,) rad (None:
+        zeros); ``date`` defaults to now (UTC)."""
         X = np.asarray(X, dtype=float)
         if X.shape != (4, 4) or not np.all(np.isfinite(X)):
             raise CalibrationError(f"T_flange_scanner must be a finite (4, 4) pose, got {X.shape}")
@@ -131,7 +139,13 @@ class HandEyeCalibration:
                    method=method,
                    T_flange_scanner=MountTransform(tuple(float(v) for v in X[:3, 3]),
                                                    tuple(float(v) for v in q)),
-                   residuals=residuals)
+                   residuals=residuals,
+                   joint_offsets=tuple(float(v) for v in (np.zeros(7) if joint_offsets is None
+                                                          else np.asarray(joint_offsets, dtype=float).reshape(7))))
+
+    def kinematics(self) -> Kinematics:
+        """The runtime's robot model with this calibration: its mount and encoder offsets."""
+        return Kinematics(T_flange_scanner=self.matrix(), joint_offsets=np.array(self.joint_offsets))
 
 
 @dataclass(frozen=True)

@@ -2,16 +2,18 @@
 
 The model is the shipped URDF (:data:`oralscan.drivers.fr3.description.URDF_PATH`) unless another
 URDF is given; the flange→scanner and scanner→tcp transforms can be overridden (e.g. by a hand-eye
-calibration) without re-rendering the URDF.
+calibration) without re-rendering the URDF, and joint-encoder offsets (a kinematic calibration)
+folded into the joint placements.
 
 Frames: ``"flange"`` (= URDF ``fr3_flange``), ``"scanner"`` (optical frame), ``"tcp"`` (scanpoint),
 or any other URDF link name. All poses are ``T_base_frame`` (4,4), metres.
 
-An instance holds one Pinocchio ``Data`` and is not thread-safe: use one per thread.
+An instance may be shared by threads: each thread gets its own Pinocchio ``Data`` (:attr:`Kinematics.data`).
 """
 
 from __future__ import annotations
 
+import math
 import threading
 from pathlib import Path
 from typing import NamedTuple
@@ -21,12 +23,14 @@ import pinocchio as pin
 
 from oralscan.drivers.fr3.description import URDF_PATH
 
-__all__ = ["Kinematics", "IkResult", "DEFAULT_DAMPING", "DEFAULT_MAX_STEP"]
+__all__ = ["Kinematics", "IkResult", "DEFAULT_DAMPING", "DEFAULT_MAX_STEP", "MAX_JOINT_OFFSET"]
 
 #: DLS damping λ (paper: λ = 0.01), used as (J Jᵀ + λ² I)
 DEFAULT_DAMPING = 0.01
 #: default bound on one IK step, max |Δq_i| (rad)
 DEFAULT_MAX_STEP = 0.1
+#: rad, the largest encoder offset a model accepts (a calibration's offsets are mrad)
+MAX_JOINT_OFFSET = 0.05
 
 _ALIASES = {"flange": "fr3_flange", "scanner": "scanner", "tcp": "tcp"}
 
@@ -75,11 +79,18 @@ class Kinematics:
         urdf_text_or_path: URDF XML text, or a path to a URDF file; None = shipped URDF.
         T_flange_scanner: (4,4) override of the URDF's flange→scanner mount, or None.
         T_scanner_tcp: (4,4) override of the URDF's scanner→tcp offset, or None.
+        joint_offsets: (7,) rad encoder offsets (measured − true joint angle, from a kinematic
+            calibration), or None (zeros). Every method takes and returns *measured* joints:
+            ``fk(q)`` is the URDF's FK at ``q − joint_offsets``, IK returns the measured angles
+            that reach the target, and the joint limits stay the encoders' (the robot checks
+            its limits on what its encoders read). Each offset is folded into its joint's
+            placement (a turn about the joint axis by ``−offset``), so no call pays for it.
     """
 
     def __init__(self, urdf_text_or_path: str | Path | None = None,
                  T_flange_scanner: np.ndarray | None = None,
-                 T_scanner_tcp: np.ndarray | None = None) -> None:
+                 T_scanner_tcp: np.ndarray | None = None,
+                 joint_offsets: np.ndarray | None = None) -> None:
         src = URDF_PATH if urdf_text_or_path is None else urdf_text_or_path
         if isinstance(src, str) and "<robot" in src:
             self.model = pin.buildModelFromXML(src)
@@ -99,6 +110,12 @@ class Kinematics:
             self._set_child_frame("fr3_flange", ("scanner", "scanner_mount"),
                                   _transform("T_flange_scanner", T_flange_scanner))
         self._set_child_frame("scanner", ("tcp", "tcp_joint"), T_st)
+        self.joint_offsets = np.zeros(7) if joint_offsets is None else _vector("joint_offsets", joint_offsets, 7)
+        """(7,) rad measured − true joint angles folded into the model."""
+        if np.abs(self.joint_offsets).max() > MAX_JOINT_OFFSET:
+            raise ValueError(f"joint_offsets {self.joint_offsets.tolist()} rad: each must be within "
+                             f"±{MAX_JOINT_OFFSET} rad (an encoder offset, not a pose)")
+        self._fold_joint_offsets()
         self._local = threading.local()   # pinocchio Data per thread: see :attr:`data`
         self._fids: dict[str, int] = {}    # frame name or alias -> pinocchio frame id
         self.q_min = np.array(self.model.lowerPositionLimit, dtype=float)
@@ -150,6 +167,20 @@ class Kinematics:
                 frame = self.model.frames[fid]
                 frame.placement = placement
                 self.model.frames[fid] = frame
+
+    def _fold_joint_offsets(self) -> None:
+        """``placement_j · Rz(q_j − b_j) = (placement_j · Rz(−b_j)) · Rz(q_j)``: every FR3 joint
+        turns about its own z axis, so a turn of the joint placement carries the offset."""
+        for j in range(1, self.model.njoints):
+            b = float(self.joint_offsets[self.model.joints[j].idx_q])
+            if b == 0.0:
+                continue
+            if self.model.joints[j].shortname() != "JointModelRZ":
+                raise ValueError(f"joint_offsets: joint {self.model.names[j]!r} is a "
+                                 f"{self.model.joints[j].shortname()}, not a revolute joint about z")
+            c, s = math.cos(-b), math.sin(-b)
+            turn = pin.SE3(np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]), np.zeros(3))
+            self.model.jointPlacements[j] = self.model.jointPlacements[j] * turn
 
     @property
     def T_flange_scanner(self) -> np.ndarray:

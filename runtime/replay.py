@@ -135,7 +135,8 @@ class _Scan:
         except PolicyError as exc:
             raise ReplayError(str(exc)) from exc
         kin = Kinematics(T_flange_scanner=np.asarray(params["T_flange_scanner"]),
-                         T_scanner_tcp=np.asarray(params["T_scanner_tcp"]))
+                         T_scanner_tcp=np.asarray(params["T_scanner_tcp"]),
+                         joint_offsets=np.asarray(params.get("joint_offsets", np.zeros(7))))
         cfg = self.cfg
         self.T_world_base = pose_matrix_from_config(cfg.robot.base_position, cfg.robot.base_quaternion)
         T_base_world = np.linalg.inv(self.T_world_base)

@@ -561,7 +561,8 @@ class RuntimeService:
         params = {"config": to_dict(replace(self.cfg, workspace=self.workspace)),
                   "policy": str(self.policy_path) if self.policy_path is not None else "",
                   "T_flange_scanner": self.kin.T_flange_scanner.tolist(),
-                  "T_scanner_tcp": self.kin.T_scanner_tcp.tolist()}
+                  "T_scanner_tcp": self.kin.T_scanner_tcp.tolist(),
+                  "joint_offsets": self.kin.joint_offsets.tolist()}
         msg = protocol.make(protocol.STRING, data=json.dumps(params))
         self._record_ring.put(("raw", self.keys.scan_start, protocol.STRING,
                                protocol.encode(protocol.STRING, msg), now))

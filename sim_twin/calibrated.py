@@ -88,6 +88,8 @@ class TwinCalibrationConfig:
     noise_seed: int = param(0, lo=0, hi=2**31 - 1, doc="scanner-noise seed of the collect")
     phantom_samples: int = param(100_000, lo=1000, hi=10_000_000, doc="surface samples of the ICP target")
     max_ticks: int = param(100_000, lo=100, hi=10_000_000, doc="control ticks the collect may take at most")
+    joint_offsets: bool = param(True, doc="the solve also fits encoder offsets of joints 2-6 (kinematic "
+                                          "calibration, [solve.refine] estimate_joint_offsets)")
 
 
 @dataclass(frozen=True, eq=False)
@@ -102,6 +104,8 @@ class TwinCalibration:
         n_views: views the solve used.
         X_error: (m, rad) of X against the true mount.
         base_error: (m, rad) of ``T_world_base`` against the true base (at its origin).
+        joint_offsets: (7,) rad the solved encoder offsets (zeros when not fitted);
+        joint_offsets_sd: (7,) rad their posterior sd.
     """
 
     X: np.ndarray
@@ -111,11 +115,13 @@ class TwinCalibration:
     n_views: int
     X_error: tuple[float, float]
     base_error: tuple[float, float]
+    joint_offsets: np.ndarray
+    joint_offsets_sd: np.ndarray
 
     @property
     def runtime(self) -> RuntimeCalibration:
-        """The mount and base the scan integrates with."""
-        return RuntimeCalibration(self.X, self.T_world_base)
+        """The mount, base and encoder offsets the scan integrates with."""
+        return RuntimeCalibration(self.X, self.T_world_base, self.joint_offsets)
 
 
 def calibration_errors(errors: PoseErrorConfig) -> PoseErrorConfig:
@@ -203,14 +209,15 @@ def calibrate_twin(kinematics: Kinematics, errors: PoseErrorConfig = PoseErrorCo
         _lockstep_collect(plan, prior, rt, ws, scanner, kinematics, cal_err, rec, cfg)
     finally:
         rec.close()
-    solve = SolveConfig(refine=RefineConfig(estimate_phantom_pose=True))
+    solve = SolveConfig(refine=RefineConfig(estimate_phantom_pose=True, estimate_joint_offsets=cfg.joint_offsets))
     data = load_views(workdir / "collect.mcap", solve.max_frames_per_view)
     rep = solve_views(data, phantom, P, Kinematics(), solve)
     check_against_nominal(rep.X, data.T_flange_scanner_nominal, source="the twin's solved calibration")
     P_cal = rep.refinement.T_base_phantom
     T_world_base = P @ invert_pose(P_cal)        # world = base on the twin: the fixture sits at P
     return TwinCalibration(rep.X, P_cal, T_world_base, float(rep.refinement.rms), len(rep.used_views),
-                           pose_error(rep.X, kinematics.T_flange_scanner), pose_error(T_world_base, np.eye(4)))
+                           pose_error(rep.X, kinematics.T_flange_scanner), pose_error(T_world_base, np.eye(4)),
+                           rep.refinement.joint_offsets.copy(), rep.refinement.joint_offsets_sd.copy())
 
 
 def _lockstep_collect(plan: CalibrationPlan, prior: Kinematics, rt: RuntimeConfig, ws: WorkspaceFrame,

@@ -97,6 +97,8 @@ class RuntimeCalibration:
     """(4, 4) the calibrated mount (the solved X)."""
     T_world_base: np.ndarray
     """(4, 4) the calibrated robot base in world (from the solved phantom placement)."""
+    joint_offsets: np.ndarray | None = None
+    """(7,) rad the calibrated encoder offsets (measured − true; None: not calibrated, zeros)."""
 
 
 @dataclass(frozen=True)
@@ -174,8 +176,11 @@ class PoseErrorModel:
         self.believed_kinematics = (kinematics if calibration is None and not (
             any(errors.handeye_translation) or any(errors.handeye_rotation))
                                     else Kinematics(T_flange_scanner=mount @ E,
-                                                    T_scanner_tcp=kinematics.T_scanner_tcp))
-        """The runtime's robot model (its mount: the calibrated or true one, times the hand-eye error)."""
+                                                    T_scanner_tcp=kinematics.T_scanner_tcp,
+                                                    joint_offsets=None if calibration is None
+                                                    else calibration.joint_offsets))
+        """The runtime's robot model (its mount: the calibrated or true one, times the hand-eye error;
+        the calibrated encoder offsets)."""
         self.joint_bias = np.asarray(errors.joint_bias, dtype=np.float64)
         """(7,) rad added to every joint reading."""
         self.offset_ns = int(round(errors.stamp_offset * 1e9))

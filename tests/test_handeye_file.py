@@ -46,9 +46,37 @@ def test_round_trip(good_file):
     assert dt < 1e-15 and dr < 1e-12
     data = tomllib.loads(good_file.read_text())
     assert set(data) == {"format_version", "robot_id", "scanner_id", "date", "method",
-                         "T_flange_scanner", "residuals"}
+                         "T_flange_scanner", "residuals", "joint_offsets"}
+    assert data["joint_offsets"] == [0.0] * 7
     assert data["T_flange_scanner"]["quaternion_wxyz"][0] >= 0.0
     assert data["residuals"]["per_view_rms"] == [8.9e-6, 9.2e-6, 9.0e-6]
+
+
+def test_joint_offsets_round_trip_and_reach_the_runtime_model(tmp_path):
+    """A kinematic calibration's encoder offsets: written, read back, refused out of range, and
+    the model the runtime builds from the file places the scanner at FK(q − offsets)."""
+    b = np.array([0.0, -1e-3, 1e-3, 1e-3, -1e-3, 1e-3, 0.0])
+    path = write_calibration(tmp_path / "handeye.toml", _calibration(joint_offsets=b))
+    cal = load_calibration(path)
+    np.testing.assert_array_equal(cal.joint_offsets, b)
+    q = np.array([0.1, -0.4, 0.2, -2.0, 0.1, 1.8, 0.6])
+    from oralscan.runtime.kinematics import Kinematics
+    np.testing.assert_allclose(cal.kinematics().fk(q, "scanner"),
+                               Kinematics(T_flange_scanner=X_CAL).fk(q - b, "scanner"), atol=1e-12)
+    text = path.read_text()
+    assert "joint_offsets = [0.0, -0.001, 0.001, 0.001, -0.001, 0.001, 0.0]" in text
+    path.write_text(text.replace("joint_offsets = [0.0, -0.001,", "joint_offsets = [0.0, -0.3,"))
+    with pytest.raises(CalibrationError, match=r"joint_offsets"):
+        load_calibration(path)
+    path.write_text(text.replace("joint_offsets = [0.0, -0.001,", "joint_offsets = [-0.001,"))
+    with pytest.raises(CalibrationError, match=r"joint_offsets"):
+        load_calibration(path)
+
+
+def test_a_file_without_joint_offsets_means_none(good_file):
+    text = good_file.read_text()
+    good_file.write_text("\n".join(l for l in text.splitlines() if not l.startswith("joint_offsets")))
+    np.testing.assert_array_equal(load_calibration(good_file).joint_offsets, np.zeros(7))
 
 
 def test_default_date_is_iso8601_utc():

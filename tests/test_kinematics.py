@@ -153,3 +153,28 @@ def test_bounded_ik_step_never_moves_a_joint_further_out(kin):
         assert q_next[5] >= q[5] - 1e-12
         q = q_next
 
+
+
+def test_joint_offsets_make_the_model_of_the_measured_joints(kin):
+    """Encoder offsets b (measured − true): FK, Jacobian and IK take measured joints, so fk(q)
+    is the plain model's FK at q − b, and IK answers with the angles the encoders will read."""
+    b = np.array([1e-3, -2e-3, 0.5e-3, 1e-3, -1e-3, 2e-3, -0.7e-3])
+    kb = Kinematics(joint_offsets=b)
+    rng = np.random.default_rng(4)
+    for _ in range(10):
+        q = rng.uniform(0.8 * kin.q_min, 0.8 * kin.q_max)
+        for frame in ("tcp", "scanner", "flange", "fr3_link4"):
+            np.testing.assert_allclose(kb.fk(q, frame), kin.fk(q - b, frame), atol=1e-12)
+        np.testing.assert_allclose(kb.jacobian(q), kin.jacobian(q - b), atol=1e-12)
+    q0 = np.array([0.0, -0.3, 0.0, -2.2, 0.0, 1.9, 0.8])
+    target = kin.fk(q0 + np.array([0.05, 0.05, -0.05, 0.1, 0.05, -0.05, 0.1]))
+    res = kb.solve_ik(q0, target, tol_pos=1e-7, tol_rot=1e-6)
+    assert res.ok
+    np.testing.assert_allclose(kin.fk(res.q - b), target, atol=1e-6)
+    np.testing.assert_array_equal(kb.q_min, kin.q_min)          # limits stay the encoders'
+
+
+@pytest.mark.parametrize("bad", [np.full(7, 0.2), np.full(6, 1e-3), np.r_[np.nan, np.zeros(6)]])
+def test_bad_joint_offsets_are_refused(bad):
+    with pytest.raises(ValueError, match="joint_offsets"):
+        Kinematics(joint_offsets=bad)

@@ -194,6 +194,15 @@ def test_refine_refuses_start_far_from_phantom(scene):
         refine_hand_eye(scene["points"], scene["F"], far, T_BASE_PHANTOM, scene["phantom"])
 
 
+def test_joint_offsets_need_the_views_joints(scene):
+    cfg = RefineConfig(estimate_joint_offsets=True)
+    args = (scene["points"], scene["F"], X_TRUE, T_BASE_PHANTOM, scene["phantom"], cfg)
+    with pytest.raises(ValueError, match="needs the views' joints and the flange FK"):
+        refine_hand_eye(*args)
+    with pytest.raises(ValueError, match=r"joints must be finite \(\d+, 7\) rad"):
+        refine_hand_eye(*args, np.zeros((len(scene["F"]), 6)), lambda q: np.eye(4))
+
+
 def test_poor_views_rejected_with_reason(scene):
     phantom, C, points = scene["phantom"], scene["C"], scene["points"]
     few = register_view(points[0][:100], phantom, C[0])

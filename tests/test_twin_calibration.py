@@ -107,6 +107,24 @@ def test_calibration_absorbs_a_joint1_bias_into_the_base(kin, tmp_path):
     assert dt < 5e-5 and dr < 2e-4                              # without calibration: 0.45 mm, 1 mrad
 
 
+def test_calibration_measures_the_encoder_offsets_of_joints_2_to_6(kin, tmp_path):
+    """Kinematic calibration: with a ±1 mrad bias on all 7 joints the solve fits the offsets of
+    joints 2-6 (joint 1 goes into the base, joint 7 into the mount), the views fit the phantom
+    as well as unbiased ones, and a biased reading placed with the calibration lands where the
+    scanner truly is (without the offsets the base and mount compromise: ~0.1 mm surface RMS)."""
+    b = np.array([1e-3, -1e-3, 1e-3, 1e-3, -1e-3, 1e-3, -1e-3])
+    cal = calibrate_twin(kin, PoseErrorConfig(joint_bias=tuple(b)),
+                         TwinCalibrationConfig(n_poses=8, n_candidates=80, phantom_samples=30_000), tmp_path)
+    assert cal.surface_rms < 20e-6
+    np.testing.assert_allclose(cal.joint_offsets[1:6], b[1:6], atol=5e-5)
+    assert cal.joint_offsets[0] == 0.0 and cal.joint_offsets[6] == 0.0
+    assert np.all(cal.joint_offsets_sd[1:6] < 5e-5)
+    believed = cal.runtime.T_world_base @ Kinematics(T_flange_scanner=cal.X, joint_offsets=cal.joint_offsets).fk(
+        Q_SCAN + b, "scanner")
+    dt, dr = pose_error(believed, kin.fk(Q_SCAN, "scanner"))
+    assert dt < 3e-5 and dr < 2e-4
+
+
 def _bench():
     path = Path(__file__).resolve().parents[1] / "benchmarks" / "bench_registration.py"
     spec = importlib.util.spec_from_file_location("bench_registration_t24", path)
@@ -119,8 +137,9 @@ def _bench():
 @pytest.mark.slow
 def test_calibrate_then_scan_protocol_on_one_jaw():
     """The bench's headline protocol on held-out jaw 10000: the joint bias (all 7 joints) through
-    calibration and scan degrades the world CD far less than the same bias after calibration; the
-    table says per row where each error was injected."""
+    calibration and scan degrades the world CD far less than the same bias after calibration (the
+    kinematic calibration measures the offsets), the corrected scan stays within the perfect-pose
+    bar (2 %); the table says per row where each error was injected."""
     bench = _bench()
     seed = bench.HELD_OUT_SEEDS[0]
     name = "joint bias ±1 mrad"
@@ -133,6 +152,7 @@ def test_calibrate_then_scan_protocol_on_one_jaw():
     assert deg_after > 3e-4                                      # 1 mrad on joint 1 alone turns the jaw 0.45 mm
     assert deg_cal < 0.25 * deg_after                            # the calibration absorbed most of it
     assert np.isfinite(cal_cor["cd"]) and cal_cor["n_points"] > 0.5 * cal_raw["n_points"]
+    assert abs(cal_cor["cd"] / perfect["cd"] - 1.0) <= 0.02     # +45 % (3-jaw mean) before the offsets were fitted
     md = bench.table(rows)
     assert "| calibrate-then-scan | joint bias ±1 mrad | joint bias / joint bias | kinematic (no correction) |" in md
     assert "| after calibration | joint bias ±1 mrad | — (true mount and base) / joint bias |" in md
