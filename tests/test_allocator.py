@@ -90,11 +90,10 @@ def test_bound_heap_stops_the_growth_of_short_lived_threads():
     """The runtime's soak growth in small: 100 threads, one after another, each allocating 30
     blocks of 8 kB-3 MB and keeping one small array. With glibc's defaults the blocks come out of
     arena memory (the mmap threshold has risen to the largest block freed, and threads spread over
-    up to 8 arenas per core) that the small survivors keep from being returned: tens of MB. Either
-    setting alone prevents it in this probe (2 arenas: +11 MB over 300 threads; fixed threshold:
-    +7.5 MB; defaults: +120 MB)."""
+    up to 8 arenas per core) that the small survivors keep from being returned: +38 to +59 MB in
+    three runs on the 2-core machine, but it depends on which arena each thread happens to get
+    (+1.2 MB in one CI run), so only the bounded case is asserted. Bounded: +0.6 to +7.6 MB."""
     assert _growth_mb("bound") < 20.0
-    assert _growth_mb("default") > 40.0            # the probe does show the defaults' growth
 
 
 def test_an_arena_cap_set_in_the_environment_wins():
