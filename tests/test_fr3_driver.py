@@ -476,9 +476,11 @@ def test_estop_brakes_the_arm_on_its_own_while_a_stranger_commands():
     with _rig(7641, robot) as (driver, b):
         stranger = bus.Publisher(b, KEYS.joint_command, p.JOINT_STATE)
         estop = bus.Publisher(b, KEYS.estop, p.ESTOP)
-        for _ in range(5):
-            b.put(KEYS.estop, b"\x00\x01garbage", encoding=bus.encoding_for(p.ESTOP))
-        assert _wait(lambda: driver.stats.estops_rejected > 0) and not driver.estopped
+        # garbage until the driver has seen one (a put before the routes between the two sessions
+        # are up is dropped, which a loaded host makes likely)
+        assert _wait(lambda: (b.put(KEYS.estop, b"\x00\x01garbage", encoding=bus.encoding_for(p.ESTOP)),
+                              time.sleep(0.01), driver.stats.estops_rejected > 0)[2], 30.0)
+        assert not driver.estopped
         # the stranger has the arm moving
         assert _wait(lambda: command_far() and np.abs(robot.writes[-1] - Q0).max() > 1e-3, 30.0)
         estop.put(p.make(p.ESTOP, header=p.header(time.time_ns(), ""), engaged=True,
