@@ -502,9 +502,11 @@ def test_latched_fault_is_cleared_only_by_reset(rig):
     rig.query(KEYS.reset)
     wait_for(lambda: not rig.status()["latched"], 5.0, "cleared by reset")
     assert rig.status()["state"] == "idle"                 # it faulted while idle: back to idle
+    # the events are their own messages: the "cleared" one may land after the status that shows it
+    wait_for(lambda: any(e[1] == "reset" and e[3].startswith("cleared estop") for e in rig.events_since(mark)),
+             10.0, "the reset's cleared event")
     ev = rig.events_since(mark)
     assert any(e[1] == "reset" and e[3].startswith("reset refused") for e in ev)
-    assert any(e[1] == "reset" and e[3].startswith("cleared estop") for e in ev), [e for e in ev if e[1] == "reset"]
     rig.assert_commands_inside_limits(mark)
     rig.assert_recorded("reset", mark[0])
 
